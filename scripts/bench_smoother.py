@@ -6,7 +6,8 @@ prints the real-time factor, the mean wall time per keyframe (build /
 optimize / marginalize) and the ratios against gtsam:batch and gtsam:isam2.
 ``--profile METHOD`` adds a cProfile summary of that method's run.
 
-    OMP_NUM_THREADS=1 python scripts/bench_smoother.py --duration 60
+    python scripts/bench_smoother.py --duration 60
+    python scripts/bench_smoother.py --data euroc --lag 30
 """
 import argparse
 import cProfile
@@ -17,6 +18,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import vins_graph._threads  # noqa: E402,F401  (one BLAS thread: the benchmark is on one core)
 
 
 def main(argv=None):
@@ -29,12 +32,27 @@ def main(argv=None):
     ap.add_argument("--lag", type=int, default=10)
     ap.add_argument("--methods", default="smoother:std,smoother:fej,smoother:invariant,gtsam:batch,gtsam:isam2")
     ap.add_argument("--profile", default=None, help="method to profile")
+    ap.add_argument("--data", choices=("circle", "euroc"), default="circle",
+                    help="the simulated circle (seed 1), or the built-in 30 s of EuRoC V1_01_easy from its "
+                         "static initialization at 5 s, where gtsam:isam2 runs (it stops on the circle)")
     args = ap.parse_args(argv)
-    ds = simulate(SimConfig(trajectory="circle", duration=args.duration, seed=1, max_features=100))
-    init = resolve_initial(ds, RunConfig(init="draw"))
+    if args.data == "euroc":
+        from vins_graph.io.eqvio import load_builtin
+        from vins_graph.static_init import static_initialization
+        ds = load_builtin(duration=min(args.duration, 30.0))
+        init = static_initialization(ds)
+        args.duration = float(ds.imu.t[-1] - init.t)
+    else:
+        ds = simulate(SimConfig(trajectory="circle", duration=args.duration, seed=1, max_features=100))
+        init = resolve_initial(ds, RunConfig(init="draw"))
     per_kf = {}
     for m in args.methods.split(","):
-        cfg = RunConfig(initial=init, options={"lag": args.lag})
+        options = {"lag": args.lag}
+        if args.data == "euroc" and m.startswith("gtsam:"):
+            # as in scripts/euroc_table.py: gtsam marginalizes the smart factors itself, the setting
+            # under which gtsam:isam2 runs on these data (with the views dropped it stops at keyframe 95)
+            options["drop_leaving_views"] = False
+        cfg = RunConfig(initial=init, options=options)
         prof = cProfile.Profile() if m == args.profile else None
         start = time.perf_counter()
         if prof:

@@ -31,12 +31,18 @@ sys.path.insert(0, str(REPO))
 # not mention is dropped, so that a script whose interface changed still runs with its defaults.
 ALL_METHODS = ("ekf:std,ekf:fej,ekf:fej2,ekf:oc,ekf:ri,ekf:ideal,smoother:std,smoother:fej,smoother:invariant,"
                "gtsam:batch,gtsam:isam2")
+YAW10_METHODS = ("ekf:std,ekf:fej,ekf:fej2,ekf:oc,ekf:ri,ekf:ideal,smoother:std,smoother:fej,"
+                 "smoother:invariant")
 STEPS = [
     ("demo", "the main demo (make demo): smoother std/fej/invariant vs ekf std/fej/ri",
      ["--out", "{dir}", "--jobs", "{jobs}", "--quiet"]),
     ("montecarlo", "every method, 20 runs of the 60 s circle at 1 px: ATE and NEES (issues 3 and 4)",
      ["--out", "{dir}", "--jobs", "{jobs}", "--quiet", "--runs", "20", "--duration", "60",
       "--methods", ALL_METHODS]),
+    ("montecarlo:yaw10", "EKF and smoother variants, 20 runs, initial yaw sigma 10 deg: std's spurious yaw "
+     "information (issues 3 and 4)",
+     ["--out", "{dir}", "--jobs", "{jobs}", "--quiet", "--runs", "20", "--duration", "60",
+      "--init-yaw-sigma-deg", "10", "--methods", YAW10_METHODS]),
     ("ekf_consistency", "MSCKF variants with P0 = P_base (sigma_yaw 0): NEES and RMSE (issue 3)",
      ["--out", "{dir}/ekf_consistency.json", "--jobs", "{jobs}", "--runs", "20", "--duration", "60",
       "--init-yaw-sigma-deg", "0"]),
@@ -52,6 +58,8 @@ STEPS = [
      ["--json", "{dir}/euroc_table.json", "--markdown", "{dir}/report.md", "--heading-check"]),
     ("bench_ekf", "MSCKF timing benchmark (issue 3)", ["--out", "{dir}", "--jobs", "{jobs}"]),
     ("bench_smoother", "smoother timing benchmark (issue 4)", ["--duration", "60"]),
+    ("bench_smoother:euroc", "smoother timing on EuRoC V1_01, lag 30, with gtsam:isam2 (issue 4)",
+     ["--data", "euroc", "--lag", "30"]),
     ("bench_frontend", "feature-tracking front-end benchmark (issue 6)", ["--json", "{dir}/bench_frontend.json"]),
 ]
 TAIL_LINES = 60

@@ -165,10 +165,14 @@ def test_smart_fej_system_keeps_the_nullspace_away_from_the_lin_point(window):
     N = nullspace_gtsam(sm.values, keys)
     lam = np.linalg.eigvalsh(H)[-1]
     for n in N.T:
-        assert n @ H @ n / (n @ n * lam) < 1e-14
+        # zero to rounding: H n against the size of the terms it sums (measured 1e-14 .. 1.5e-13),
+        # and the energy bound (measured 1e-17 .. 6e-14)
+        assert np.linalg.norm(H @ n) < 1e-12 * np.linalg.norm(np.abs(H) @ np.abs(n))
+        assert abs(n @ H @ n) / (n @ n * lam) < 1e-12
         assert abs(n @ g) / (np.linalg.norm(n) * np.linalg.norm(g)) < 1e-9
     Hc, _ = smart_fej_system(rows, cur, cur, sm.tracks.camera, lay)
-    assert np.abs(N[:, 3] @ Hc @ N[:, 3]) / (N[:, 3] @ N[:, 3] * lam) > 1e-12   # the current point leaks
+    # Jacobians at the current poses leak along yaw (measured 1.1e-5)
+    assert np.abs(N[:, 3] @ Hc @ N[:, 3]) / (N[:, 3] @ N[:, 3] * lam) > 1e-8
 
 
 def test_smart_fej_system_is_the_schur_complement_at_lin_poses_and_the_current_point(window):

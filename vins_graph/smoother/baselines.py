@@ -80,7 +80,7 @@ class GtsamFixedLag:
         self.lag_s = (opts.lag - 0.5) * period
         if variant == "batch":
             lm = gtsam.LevenbergMarquardtParams()
-            lm.setMaxIterations(opts.max_iterations)
+            lm.setMaxIterations(opts.lm_iterations)
             # The batch smoother's own LM damps with lambda * I and lowers lambda down to 1e-10 after
             # every accepted step; gtsam 4.3's Cholesky then rejects the window (equilibrated
             # condition number above 1/sqrt(eps): millimetre IMU constraints against a gauge held

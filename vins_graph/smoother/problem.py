@@ -43,7 +43,13 @@ class Options:
     """Options of ``smoother:*`` and ``gtsam:*`` (``--set KEY=VALUE``).
 
     lag                 keyframes kept in the window after marginalization (10)
-    max_iterations      Gauss-Newton/LM iterations per keyframe (5)
+    max_iterations      smoother:*: Gauss-Newton/LM iterations per keyframe (1).  The window is
+                        warm-started, so every keyframe is relinearized once per new keyframe
+                        while it is in the window (as iSAM2 relinearizes once per update).  On
+                        20 seeds of the 60 s circle, 1 and 5 iterations give for std an ATE of
+                        0.411 and 0.414 m and a position NEES of 4.16 and 4.20 (invariant 0.416
+                        and 0.420 m, 4.19 and 4.24); on EuRoC V1_01 invariant gives 0.034 m with
+                        either.  1 is 3x faster than 5
     rel_tol             stop when the step's norm falls below this (1e-6)
     cost_tol            stop when the predicted cost decrease is below this, and accept
                         steps that raise the cost by less (1e-3; a smart factor's error
@@ -64,6 +70,7 @@ class Options:
                         the four unobservable directions (nullspace test)
     keep_factors        keep every factor ever used (tests; default off)
     relinearize_threshold   gtsam:isam2 relinearization threshold (0.01)
+    lm_iterations       gtsam:batch: Levenberg-Marquardt iterations per update (5)
     lm_lambda           gtsam:batch: fixed Levenberg-Marquardt damping lambda * I (1000; lower
                         values let gtsam's Cholesky reject the window as ill-conditioned)
     drop_leaving_views  gtsam:*: take a leaving keyframe's observations out of the smart factors
@@ -77,7 +84,7 @@ class Options:
                         which its Schur-complement Hessian assumes
     """
     lag: int = 10
-    max_iterations: int = 5
+    max_iterations: int = 1
     rel_tol: float = 1e-6
     cost_tol: float = 1e-3
     rank_tolerance: float = 2.0
@@ -88,6 +95,7 @@ class Options:
     nullspace_free_prior: bool = False
     keep_factors: bool = False
     relinearize_threshold: float = 0.01
+    lm_iterations: int = 5
     lm_lambda: float = 1000.0
     drop_leaving_views: bool = True
     refine_points: bool = True
@@ -106,9 +114,11 @@ class Options:
             raise ConfigError(f"lag must be >= 2 keyframes, got {opts.lag}")
         if opts.solver not in ("gn", "lm"):
             raise ConfigError(f"solver must be gn or lm, got {opts.solver!r}")
-        if int(opts.max_iterations) < 1:
-            raise ConfigError(f"max_iterations must be >= 1, got {opts.max_iterations}")
-        opts.lag, opts.max_iterations = int(opts.lag), int(opts.max_iterations)
+        for name in ("max_iterations", "lm_iterations"):
+            if int(getattr(opts, name)) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(opts, name)}")
+            setattr(opts, name, int(getattr(opts, name)))
+        opts.lag = int(opts.lag)
         return opts
 
 
