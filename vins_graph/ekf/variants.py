@@ -32,7 +32,8 @@ Variants
            relative to the other clones, a few per cent of the window's
            baseline, and the nullspace projection with the first-estimate H_f
            leaves part of the triangulation error in the residual.  On the
-           60 s circle it is overconfident in position (NEES ~50-70).
+           60 s circle it is overconfident in position (20 runs: NEES 33, 35 and 24
+           at an initial yaw sigma of 1, 0 and 10 deg).
     fej2   fej's Phi; H at the current estimates (clones and triangulated point),
            its theta blocks mapped into the first-estimate chain's yaw
            direction: ``H_theta -= H_p [p - p_first]x`` (see :class:`Fej2`).
