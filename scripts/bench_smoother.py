@@ -1,7 +1,8 @@
 """Speed of the smoothers on one factor stream (issue 4, must-show 6).
 
 Runs ``smoother:*`` and the GTSAM baselines one after the other in this
-process on the same simulated circle (lag 10, ~100 features per frame) and
+process on the same data, the simulated circle (default; lag 10, ~100
+features per frame) or, with ``--data euroc``, EuRoC V1_01_easy, and
 prints the real-time factor, the mean wall time per keyframe (build /
 optimize / marginalize) and the ratios against gtsam:batch and gtsam:isam2.
 ``--profile METHOD`` adds a cProfile summary of that method's run.

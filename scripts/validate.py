@@ -165,7 +165,7 @@ def report(results, args, wall):
     for r in results:
         lines.append(f"| {r['name']} | {what.get(r['name'], '')} | {r['status']} | "
                      f"{r['wall_s']:.0f} |" if r["status"] != "missing" else
-                     f"| {r['name']} | {what.get(r['name'], '')} | missing (scripts/{r['name']}.py not found) | - |")
+                     f"| {r['name']} | {what.get(r['name'], '')} | missing (scripts/{r['name'].partition(':')[0]}.py not found) | - |")
     for r in results:
         if r["status"] == "missing":
             continue

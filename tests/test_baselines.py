@@ -45,7 +45,7 @@ def test_drop_keyframe_removes_exactly_the_leaving_observations():
 
 
 def test_batch_baseline_10s_does_not_diverge(ten_seconds):
-    """Measured (seed 1): ATE 0.47 deg / 0.25 m, NEES 1.2 / 1.75 (smoother:std 1.52 deg / 0.22 m).
+    """Measured (seed 1): ATE 0.47 deg / 0.25 m, NEES 1.2 / 1.75 (smoother:std 1.53 deg / 0.21 m).
 
     Bounds are about twice the measured ATE and three times the NEES; a diverging run
     (before the fix: > 100 deg, NEES in the thousands) is far outside them.

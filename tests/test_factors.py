@@ -131,7 +131,7 @@ def window():
     from vins_graph.sim import SimConfig, simulate
     from vins_graph.smoother.window import FixedLagSmoother
     ds = simulate(SimConfig(trajectory="circle", duration=1.2, seed=1))
-    return FixedLagSmoother(ds, resolve_initial(ds, RunConfig(init="draw")), "std", {}).run()
+    return FixedLagSmoother(ds, resolve_initial(ds, RunConfig(init="draw")), "std", {"max_iterations": 1}).run()
 
 
 def test_smart_fej_system_equals_gtsam_smart_factors_at_one_point(window):

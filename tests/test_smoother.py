@@ -103,7 +103,7 @@ def _transform_error(ds, mode, R_w, t_w):
     init = _initial(ds)
     # three fixed Gauss-Newton steps: no tolerance-based branch, and every step stays above gtsam's
     # retriangulation threshold (smart factors reuse their point while the poses move < 1e-5); with
-    # the default five iterations that cache decision can flip under a rotation (measured 2e-8 relative)
+    # five iterations that cache decision can flip under a rotation (measured 2e-8 relative)
     opts = {"rel_tol": 0.0, "max_iterations": 3}
     a = run_method(f"smoother:{mode}", ds, RunConfig(initial=init, options=opts)).estimate
     b = run_method(f"smoother:{mode}", ds.transformed_world(R_w, t_w),

@@ -10,6 +10,8 @@ import importlib
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from .errors import ConfigError
 from .initial import InitialState, PriorConfig, initial_state
 
@@ -100,7 +102,11 @@ def run_method(method, dataset, config: RunConfig | None = None) -> RunResult:
     wall = time.perf_counter() - start
     result.info.setdefault("method", method)
     result.info["wall_time_s"] = wall
-    frames = dataset.frame_times
-    if len(frames) > 1 and wall > 0:
-        result.info["real_time_factor"] = float(frames[-1] - frames[0]) / wall
+    # data seconds the estimator processed (from its initial time on, e.g. after a static
+    # initialization) per wall second
+    t = np.asarray(result.estimate.t) if result.estimate is not None else np.zeros(0)
+    if len(t) < 2:
+        t = np.asarray(dataset.frame_times)
+    if len(t) > 1 and wall > 0:
+        result.info["real_time_factor"] = float(t[-1] - t[0]) / wall
     return result
