@@ -17,9 +17,11 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import vins_graph._threads  # noqa: E402,F401  (one BLAS thread, before numpy: reproducible rounding)
+
+import numpy as np  # noqa: E402
 
 METHODS = ["smoother:std", "smoother:fej", "smoother:invariant", "gtsam:batch", "gtsam:isam2",
            "ekf:std", "ekf:fej", "ekf:oc", "ekf:ri", "ekf:ideal"]
