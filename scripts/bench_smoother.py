@@ -38,6 +38,7 @@ def main(argv=None):
                          "static initialization at 5 s, where gtsam:isam2 runs (it stops on the circle)")
     args = ap.parse_args(argv)
     if args.data == "euroc":
+        from euroc_table import method_options as euroc_options
         from vins_graph.io.eqvio import load_builtin
         from vins_graph.static_init import static_initialization
         ds = load_builtin(duration=min(args.duration, 30.0))
@@ -48,11 +49,9 @@ def main(argv=None):
         init = resolve_initial(ds, RunConfig(init="draw"))
     per_kf = {}
     for m in args.methods.split(","):
-        options = {"lag": args.lag}
-        if args.data == "euroc" and m.startswith("gtsam:"):
-            # as in scripts/euroc_table.py: gtsam marginalizes the smart factors itself, the setting
-            # under which gtsam:isam2 runs on these data (with the views dropped it stops at keyframe 95)
-            options["drop_leaving_views"] = False
+        # on EuRoC the table's settings (gtsam:isam2 only runs there with gtsam marginalizing the smart
+        # factors itself; with the views dropped it stops at keyframe 95)
+        options = euroc_options(m, args.lag) if args.data == "euroc" else {"lag": args.lag}
         cfg = RunConfig(initial=init, options=options)
         prof = cProfile.Profile() if m == args.profile else None
         start = time.perf_counter()

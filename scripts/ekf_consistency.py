@@ -12,7 +12,6 @@ a consistent filter gives 3).  The table shows the mean over runs.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path

@@ -35,6 +35,17 @@ import numpy as np  # noqa: E402
 SEGMENTS_M = [1.0, 2.0, 4.0, 8.0]
 
 
+def method_options(method, lag, options=None):
+    """Options of ``method`` on these data: ``lag`` keyframes for the windowed methods (0 keeps their
+    default), and gtsam marginalizing the smart factors itself, the plain-GTSAM reference's setting
+    (better at lag 30, and the one under which gtsam:isam2 runs here); ``options`` come last."""
+    family = method.partition(":")[0]
+    out = {"lag": lag} if family in ("smoother", "gtsam") and lag else {}
+    if family == "gtsam":
+        out["drop_leaving_views"] = False
+    return {**out, **(options or {})}
+
+
 def evaluate_run(ds, initial, method, options=None, yaw_sigma_deg=None, diverged_m=1.0):
     """Run ``method`` from ``initial`` and evaluate it from ``initial.t`` on; a row of the table."""
     from vins_graph.estimators import RunConfig, run_method
@@ -123,16 +134,8 @@ def main(argv=None):
     methods = args.methods.split(",") if args.methods else available_methods()
     options = parse_options(args.set)
     rows = []
-    def method_options(m):
-        family = m.partition(":")[0]
-        out = {"lag": args.lag} if family in ("smoother", "gtsam") and args.lag else {}
-        if family == "gtsam":
-            # the plain-GTSAM reference: gtsam marginalizes the smart factors itself (better at lag 30)
-            out["drop_leaving_views"] = False
-        return {**out, **options}
-
     for m in methods:
-        row, _ = evaluate_run(ds, initial, m, method_options(m), diverged_m=args.diverged_m)
+        row, _ = evaluate_run(ds, initial, m, method_options(m, args.lag, options), diverged_m=args.diverged_m)
         rows.append(row)
         print(f"{m:22s} {row['status']:9s} ATE {_fmt(row.get('ate_deg'), '.3f')} deg "
               f"{_fmt(row.get('ate_m'), '.4f')} m  RTF {_fmt(row.get('real_time_factor'), '.1f')}"

@@ -42,9 +42,6 @@ from ..lie import SO3
 TH, P, V, BG, BA = (slice(3 * i, 3 * i + 3) for i in range(5))
 
 
-hat_batch = SO3.hat_batch
-
-
 def _exp_jr_batch(phi):
     """Exp(phi) and Jr(phi) for (n, 3) rotation vectors."""
     th = np.linalg.norm(phi, axis=1)
@@ -54,7 +51,7 @@ def _exp_jr_batch(phi):
     A = np.where(small, 1 - t2 / 6, np.sin(ts) / ts)
     B = np.where(small, 0.5 - t2 / 24, (1 - np.cos(ts)) / ts**2)
     C = np.where(small, 1 / 6 - t2 / 120, (ts - np.sin(ts)) / ts**3)
-    W = hat_batch(phi)
+    W = SO3.hat_batch(phi)
     W2 = W @ W
     eye = np.eye(3)
     R = eye + A[:, None, None] * W + B[:, None, None] * W2
@@ -107,9 +104,9 @@ def integrate(R0, p0, v0, bg, ba, t, gyro, accel, gravity):
     p[1:] = p0 + np.cumsum(v[:-1] * dt[:, None] + 0.5 * acc * (dt**2)[:, None], axis=0)
 
     R1Jr = R[1:] @ Jr * dt[:, None, None]                  # d theta' / d(-b_g)
-    da_dbg = 0.5 * hat_batch(a_G[1:]) @ R1Jr
+    da_dbg = 0.5 * SO3.hat_batch(a_G[1:]) @ R1Jr
     da_dba = -0.5 * (R[:-1] + R[1:])
-    ha = hat_batch(a_mid)
+    ha = SO3.hat_batch(a_mid)
     dt1, dt2 = dt[:, None, None], 0.5 * (dt**2)[:, None, None]
     Phi = np.zeros((n, 15, 15))
     Phi[:, range(15), range(15)] = 1.0

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .imu import hat_batch
+from ..lie import SO3
 
 
 def _segment_sum(x, starts):
@@ -97,7 +97,7 @@ def observation_blocks(R_lin, p_lin, p_f_lin, T_IC):
     p_C = project(R_GC, p_GC, p_f_lin)
     R_CI = T_IC[:3, :3].T
     H_f = _dpi(p_C) @ R_CI @ np.transpose(R_lin, (0, 2, 1))
-    H_th = H_f @ hat_batch(p_f_lin - p_lin)
+    H_th = H_f @ SO3.hat_batch(p_f_lin - p_lin)
     return H_th, -H_f, H_f
 
 

@@ -60,7 +60,7 @@ import numpy as np
 from ..conventions import UP_G
 from ..initial import yaw_direction
 from ..lie import SE3, SO3
-from .imu import P, TH, V, hat_batch, theta_column
+from .imu import P, TH, V, theta_column
 
 
 # ------------------------------------------------------------ coordinates
@@ -115,7 +115,7 @@ class RightInvariantError(WorldError):
 
     def H_blocks(self, H_th, H_p, p_clone):
         # H_w [theta; dp] with dp = rho - [p]x theta
-        return H_th - H_p @ hat_batch(p_clone), H_p
+        return H_th - H_p @ SO3.hat_batch(p_clone), H_p
 
     def basis(self, p, v, up=UP_G):
         N = np.zeros((15, 4))
@@ -210,7 +210,7 @@ class Fej2(Fej):
         return p_f
 
     def correct_H(self, H_th, H_p, H_f, p_N, p_f, p_lin):
-        return H_th - H_p @ hat_batch(p_lin - p_N), H_p, H_f
+        return H_th - H_p @ SO3.hat_batch(p_lin - p_N), H_p, H_f
 
 
 class Ideal(Std):

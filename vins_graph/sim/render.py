@@ -254,7 +254,7 @@ def render_sequence(out, sim_config=None, noise_sigma=0.0, seed=None, progress=F
     Returns ``(dataset, room)``: the simulated dataset (its IMU and ground truth
     are the ones written) and the rendered room.
     """
-    from . import SimConfig, simulate
+    from . import simulate
     sim_config = sim_config or euroc_like_sim_config()
     ds = simulate(sim_config)
     seed = ds.meta.get("seed", 0) if seed is None else seed

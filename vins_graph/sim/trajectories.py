@@ -23,8 +23,6 @@ times are shifted so that the simulation starts at 0.
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 

@@ -41,7 +41,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-from factors.invariant_prior import pose_tangent_to_world, world_error_to_gtsam
+from factors.invariant_prior import pose_tangent_to_world
 
 from .modes import StdMode, initial_information, nullspace_gtsam
 from .problem import ImuStream, TrackBook, anchored, imu_params, keyframe_keys, keyframe_schedule
