@@ -31,7 +31,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--lag", type=int, default=10)
-    ap.add_argument("--methods", default="smoother:std,smoother:fej,smoother:fejt,smoother:invariant,gtsam:batch,gtsam:isam2")
+    ap.add_argument("--methods", default="smoother:std,smoother:fej,smoother:fejt,smoother:oc,smoother:invariant,gtsam:batch,gtsam:isam2")
     ap.add_argument("--profile", default=None, help="method to profile")
     ap.add_argument("--data", choices=("circle", "euroc"), default="circle",
                     help="the simulated circle (seed 1), or the built-in 30 s of EuRoC V1_01_easy from its "

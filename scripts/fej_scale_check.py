@@ -41,7 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import vins_graph._threads  # noqa: E402,F401  (one BLAS thread per process)
 
 METHODS = ("ekf:std", "ekf:fej", "ekf:fej_p", "ekf:fej_R", "ekf:fejt", "ekf:fej2", "ekf:ideal",
-           "smoother:std", "smoother:fej", "smoother:fejt", "smoother:invariant")
+           "smoother:std", "smoother:fej", "smoother:fejt", "smoother:oc", "smoother:invariant")
 
 
 def _ekf_split(name):

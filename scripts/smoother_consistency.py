@@ -23,7 +23,7 @@ import vins_graph._threads  # noqa: E402,F401  (one BLAS thread, before numpy: r
 
 import numpy as np  # noqa: E402
 
-METHODS = ["smoother:std", "smoother:fej", "smoother:fejt", "smoother:invariant", "gtsam:batch", "gtsam:isam2",
+METHODS = ["smoother:std", "smoother:fej", "smoother:fejt", "smoother:oc", "smoother:invariant", "gtsam:batch", "gtsam:isam2",
            "ekf:std", "ekf:fej", "ekf:oc", "ekf:ri", "ekf:ideal"]
 
 

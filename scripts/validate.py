@@ -30,9 +30,9 @@ sys.path.insert(0, str(REPO))
 # {dir} is the step's output folder and {jobs} the --jobs value; an option the script's --help does
 # not mention is dropped, so that a script whose interface changed still runs with its defaults.
 ALL_METHODS = ("ekf:std,ekf:fej,ekf:fejt,ekf:fej2,ekf:oc,ekf:ri,ekf:ideal,smoother:std,smoother:fej,smoother:fejt,"
-               "smoother:invariant,gtsam:batch,gtsam:isam2")
+               "smoother:oc,smoother:invariant,gtsam:batch,gtsam:isam2")
 YAW10_METHODS = ("ekf:std,ekf:fej,ekf:fejt,ekf:fej2,ekf:oc,ekf:ri,ekf:ideal,smoother:std,smoother:fej,"
-                 "smoother:fejt,smoother:invariant")
+                 "smoother:fejt,smoother:oc,smoother:invariant")
 STEPS = [
     ("demo", "the main demo (make demo): smoother std/fej/fejt/invariant vs ekf std/fej/fejt/ri",
      ["--out", "{dir}", "--jobs", "{jobs}", "--quiet"]),

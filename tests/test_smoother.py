@@ -24,7 +24,8 @@ def _initial(ds, yaw=1.0):
 
 
 def test_methods_are_registered():
-    for m in ["smoother:std", "smoother:fej", "smoother:fejt", "smoother:invariant", "gtsam:batch", "gtsam:isam2"]:
+    for m in ["smoother:std", "smoother:fej", "smoother:fejt", "smoother:oc", "smoother:invariant", "gtsam:batch",
+              "gtsam:isam2"]:
         assert m in available_methods()
 
 
@@ -112,26 +113,27 @@ def _transform_error(ds, mode, R_w, t_w):
     return np.abs(b.p_GI - (a.p_GI @ R_w.T + t_w)).max() / np.abs(a.p_GI).max()
 
 
-STD_CACHE = pytest.mark.xfail(strict=False, reason=(
-    "measured 2.4e-8 relative for std on this run: gtsam's smart factors reuse their triangulation while "
-    "the camera poses move less than an element-wise threshold, and a world rotation can flip that decision; "
-    "fej, fejt and invariant stay at 1e-11"))
+GTSAM_CACHE = pytest.mark.xfail(strict=False, reason=(
+    "measured 2.4e-8 relative for std and oc on this run: gtsam's smart factors reuse their triangulation "
+    "while the camera poses move less than an element-wise threshold, and a world rotation can flip that "
+    "decision; fej, fejt and invariant stay at 1e-11"))
 
 
-@pytest.mark.parametrize("mode", [pytest.param("std", marks=STD_CACHE), "fej", "fejt", "invariant"])
+@pytest.mark.parametrize("mode", [pytest.param("std", marks=GTSAM_CACHE), "fej", "fejt",
+                                  pytest.param("oc", marks=GTSAM_CACHE), "invariant"])
 def test_rotation_about_gravity_transforms_estimates_exactly(short, mode):
     rel = _transform_error(short, mode, Rotation.from_rotvec([0, 0, 0.7]).as_matrix(), np.zeros(3))
     assert rel < 1e-9, rel
 
 
-@pytest.mark.parametrize("mode", ["std", "fej", "fejt", "invariant"])
+@pytest.mark.parametrize("mode", ["std", "fej", "fejt", "oc", "invariant"])
 def test_world_rotation_and_translation_transform_estimates_exactly(short, mode):
     # the smoother works about its initial position, so a translation of the world cancels exactly
     rel = _transform_error(short, mode, Rotation.from_rotvec([0, 0, -1.1]).as_matrix(), np.array([3.0, -2.0, 0.5]))
     assert rel < 1e-9, rel
 
 
-@pytest.mark.parametrize("mode", ["fej", "fejt", "invariant"])
+@pytest.mark.parametrize("mode", ["fej", "fejt", "oc", "invariant"])
 def test_nullspace_energy_of_consistent_modes(mode):
     ds = simulate(SimConfig(trajectory="circle", duration=2.5, seed=1))
     sm = FixedLagSmoother(ds, _initial(ds), mode, {"nullspace_free_prior": True}).run()
@@ -146,10 +148,10 @@ def test_yaw_sigma_never_shrinks_for_consistent_modes():
     init = _initial(ds, yaw=10.0)
     sig0 = np.deg2rad(10.0)
     ratios = {}
-    for mode in ["fej", "fejt", "invariant", "std"]:
+    for mode in ["fej", "fejt", "oc", "invariant", "std"]:
         est = run_method(f"smoother:{mode}", ds, RunConfig(initial=init)).estimate
         ratios[mode] = np.sqrt(est.cov[:, 2, 2]).min() / sig0
-    assert min(ratios["fej"], ratios["fejt"], ratios["invariant"]) >= 0.99, ratios
+    assert min(ratios["fej"], ratios["fejt"], ratios["oc"], ratios["invariant"]) >= 0.99, ratios
     assert ratios["std"] < 0.99, ratios
 
 
@@ -206,12 +208,14 @@ def test_observation_off_the_camera_frames_is_a_dataset_error(short):
         run_method("smoother:std", ds, RunConfig(initial=_initial(short)))
 
 
-def test_heading_invariance_of_invariant_mode_short(short):
+@pytest.mark.parametrize("mode", ["invariant", "oc"])
+def test_heading_invariance_short(short, mode):
+    """Measured on these 1.5 s: invariant 8.0e-8 m, oc 2.2e-7 m, std 0.41 m."""
     a0 = resolve_initial(short, RunConfig(init="draw", init_yaw_sigma_deg=0.1))
     b0 = resolve_initial(short, RunConfig(init="draw", init_yaw_sigma_deg=30.0))
     np.testing.assert_array_equal(a0.p_GI, b0.p_GI)
-    a = run_method("smoother:invariant", short, RunConfig(initial=a0)).estimate
-    b = run_method("smoother:invariant", short, RunConfig(initial=b0)).estimate
+    a = run_method(f"smoother:{mode}", short, RunConfig(initial=a0)).estimate
+    b = run_method(f"smoother:{mode}", short, RunConfig(initial=b0)).estimate
     d = np.linalg.norm(a.p_GI - b.p_GI, axis=1).max()
     assert d < 1e-3, d
 
@@ -244,3 +248,43 @@ def test_fejt_moves_every_frozen_pose_with_the_free_poses(short):
     assert max(np.linalg.norm(d) for d, _, _ in moves["fejt"]) > 1e-4
     for _, before, after in moves["fej"]:
         assert all(np.array_equal(after[k].translation(), T.translation()) for k, T in before.items())
+
+
+def test_oc_prior_jacobian_maps_the_nullspace_at_the_estimate_onto_the_reference():
+    """J N(x) = N(x_ref), J = I at x_ref, and under a world yaw + translation J moves with the tangents."""
+    from vins_graph.smoother.modes import OcMode, nullspace_gtsam
+    rng = np.random.default_rng(3)
+    keys = keyframe_keys(0) + keyframe_keys(1)
+
+    def values(world=(np.eye(3), np.zeros(3)), jitter=0.0):
+        R_w, t_w = world
+        out = gtsam.Values()
+        for k in (0, 1):
+            R = Rotation.from_rotvec([0.1 * k, -0.2, 1.0 + 0.3 * k]).as_matrix()
+            p = np.array([5.0 - k, 1.0 + 2 * k, 1.0])
+            v = np.array([0.3, -0.6 + k, 0.1])
+            if jitter:
+                R = Rotation.from_rotvec(jitter * rng.normal(size=3)).as_matrix() @ R
+                p, v = p + 10 * jitter * rng.normal(size=3), v + jitter * rng.normal(size=3)
+            out.insert(gtsam.symbol("x", k), gtsam.Pose3(gtsam.Rot3(R_w @ R), R_w @ p + t_w))
+            out.insert(gtsam.symbol("v", k), R_w @ v)
+            out.insert(gtsam.symbol("b", k), gtsam.imuBias.ConstantBias())
+        return out
+
+    ref = values()
+    state = rng.bit_generator.state
+    cur = values(jitter=0.02)
+    mode = OcMode()
+    d, J = mode.local(keys, ref, cur)
+    np.testing.assert_allclose(J @ nullspace_gtsam(cur, keys), nullspace_gtsam(ref, keys), atol=1e-12)
+    assert np.abs(J - np.eye(len(J))).max() > 1e-3            # it does correct std's identity
+    np.testing.assert_allclose(mode.local(keys, ref, ref)[1], np.eye(len(J)), atol=1e-12)
+    world = (Rotation.from_rotvec([0, 0, 0.9]).as_matrix(), np.array([2.0, -4.0, 0.5]))
+    rng.bit_generator.state = state
+    d_w, J_w = mode.local(keys, values(world), values(world, jitter=0.02))
+    # pose and bias tangents are body-side, a velocity's is a world vector and rotates with the world
+    T = np.eye(len(J))
+    for o in (6, 21):
+        T[o:o + 3, o:o + 3] = world[0]
+    np.testing.assert_allclose(J_w, T @ J @ T.T, atol=1e-12)
+    np.testing.assert_allclose(d_w, T @ d, atol=1e-12)

@@ -1,4 +1,4 @@
-"""Fixed-lag smoothers on GTSAM: ``smoother:{std,fej,invariant}`` and ``gtsam:{batch,isam2}``.
+"""Fixed-lag smoothers on GTSAM: ``smoother:{std,fej,fejt,oc,invariant}`` and ``gtsam:{batch,isam2}``.
 
 ``smoother:*`` is vins-graph's own window with its own marginalization
 (:mod:`.window`); the prior modes are strategies (:mod:`.modes`).

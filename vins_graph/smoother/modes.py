@@ -1,6 +1,6 @@
 """Prior modes: where the smoother linearizes and how it stores its prior.
 
-One smoother, three strategies (chosen by name):
+One smoother, five strategies (chosen by name):
 
 ``std``        the prior is a linear factor frozen at the estimate of the
                marginalization (``gtsam.LinearContainerFactor`` semantics,
@@ -19,6 +19,11 @@ One smoother, three strategies (chosen by name):
 ``fejt``       ``fej`` whose frozen poses all move with each step's mean
                translation of the poses not yet in a prior (an unobservable
                shift; see :class:`FejTMode`).
+``oc``         as ``std``, but the prior's Jacobian is the minimal (Frobenius-norm)
+               correction of I that maps the four unobservable directions at
+               the estimate onto those at the prior's reference, the
+               observability constraint of OC-EKF (Hesch et al.) applied to
+               the prior (see :class:`OcMode`).
 ``invariant``  the prior lives on the right-invariant SE_2(3) error
                ``xi = Log(X X_ref^-1)`` of each keyframe (biases additive) with
                Jacobian ``M(X)`` (:mod:`factors.invariant_prior`), so its
@@ -139,6 +144,35 @@ class FejTMode(FejMode):
         return np.mean([after.atPose3(k).translation() - before.atPose3(k).translation() for k in free], axis=0)
 
 
+class OcMode(PriorMode):
+    """``std`` whose prior Jacobian keeps the unobservable directions exactly (Hesch's OC, on the prior).
+
+    Every factor but the prior is linearized at the estimate x, where it
+    annihilates ``N(x)``, the four directions of :func:`nullspace_gtsam`.  The
+    prior ``1/2 d^T H d + g^T d`` with ``d = local(x_ref, x)`` has
+    information along ``N(x_ref)`` (what P0 and the data say about yaw and
+    position) and none along the rest of the nullspace of its
+    marginalization; ``std`` evaluates it with ``J = I`` and so gives
+    information to ``N(x) - N(x_ref)``, which is what makes it overconfident.
+    ``oc`` takes ``J = I - (N(x) - N(x_ref)) N(x)^+``, the smallest change of
+    I with ``J N(x) = N(x_ref)`` (OC-EKF's ``A* = A - (A u - w)(u^T u)^-1 u^T``
+    with ``A = I``, ``u = N(x)``, ``w = N(x_ref)``).  The prior then sees a
+    move along ``N(x)`` as the same move along ``N(x_ref)`` and adds no
+    information there.  A world rotation about gravity and a translation
+    turn both bases into ``T N M`` with one 4 x 4 column mix M (the yaw
+    column gains translations) and T rotating the world-frame velocity
+    tangents, so J becomes ``T J T^-1``: the mode is exactly invariant.  At
+    ``x = x_ref`` (a new prior) J = I.
+    """
+    name = "oc"
+    identity_jacobian = False
+
+    def local(self, keys, ref, cur):
+        d, I = super().local(keys, ref, cur)
+        N_cur, N_ref = nullspace_gtsam(cur, keys), nullspace_gtsam(ref, keys)
+        return d, I - (N_cur - N_ref) @ np.linalg.pinv(N_cur)
+
+
 class InvariantMode(PriorMode):
     """Right-invariant keyframe error; a keyframe's V only ever appears in a prior with its X."""
     name = "invariant"
@@ -215,7 +249,7 @@ def initial_information(mode, initial, keys, ref, nullspace_free=False):
     return info
 
 
-MODES = {"std": StdMode, "fej": FejMode, "fejt": FejTMode, "invariant": InvariantMode}
+MODES = {"std": StdMode, "fej": FejMode, "fejt": FejTMode, "oc": OcMode, "invariant": InvariantMode}
 
 
 def make_mode(name):
