@@ -42,8 +42,11 @@ import numpy as np
 from factors.invariant_prior import (invariant_error, invariant_jacobian, world_error_to_gtsam,
                                      world_error_to_invariant)
 from vins_graph.conventions import UP_G
+from vins_graph.lie import SO3
 
-from .problem import key_dim
+from .problem import key_dim, key_kind
+
+_UP_HAT = SO3.hat(UP_G)                 # g x a = _UP_HAT @ a, a matrix product (np.cross is slow on 3-vectors)
 
 
 def _kind(key):
@@ -53,7 +56,7 @@ def _kind(key):
 
 def gtsam_local(key, ref, cur):
     """GTSAM's local coordinates of cur's value at key, seen from ref's."""
-    kind, _ = _kind(key)
+    kind = key_kind(key)
     if kind == "x":
         return ref.atPose3(key).localCoordinates(cur.atPose3(key))
     if kind == "v":
@@ -63,23 +66,20 @@ def gtsam_local(key, ref, cur):
 
 def nullspace_gtsam(values, keys):
     """The four directions in GTSAM's tangent at ``values``, stacked over ``keys``."""
-    rows = []
+    N = np.zeros((sum(key_dim(key) for key in keys), 4))
+    o = 0
     for key in keys:
-        kind, k = _kind(key)
+        kind = key_kind(key)
         if kind == "x":
             T = values.atPose3(key)
-            R, p = T.rotation().matrix(), T.translation()
-            n = np.zeros((6, 4))
-            n[3:6, 0:3] = R.T                        # p + R rho = p + e_i
-            n[0:3, 3] = R.T @ UP_G                   # R Exp(omega) = Exp(g) R
-            n[3:6, 3] = R.T @ np.cross(UP_G, p)
+            R_T = T.rotation().matrix().T
+            N[o + 3:o + 6, 0:3] = R_T                        # p + R rho = p + e_i
+            N[o:o + 3, 3] = R_T @ UP_G                       # R Exp(omega) = Exp(g) R
+            N[o + 3:o + 6, 3] = R_T @ (_UP_HAT @ T.translation())
         elif kind == "v":
-            n = np.zeros((3, 4))
-            n[:, 3] = np.cross(UP_G, values.atVector(key))
-        else:
-            n = np.zeros((6, 4))
-        rows.append(n)
-    return np.vstack(rows)
+            N[o:o + 3, 3] = _UP_HAT @ values.atVector(key)
+        o += key_dim(key)
+    return N
 
 
 class PriorMode:
