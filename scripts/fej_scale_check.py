@@ -117,10 +117,6 @@ def one_run(seed, duration, methods, trajectory):
     ds = simulate(SimConfig(trajectory=trajectory, duration=duration, seed=seed, pixel_noise_px=1.0,
                             max_features=100, imu_noise=True))
     gt = ds.groundtruth
-
-    def at(t, a):
-        return np.stack([np.interp(t, gt.t, a[:, j]) for j in range(a.shape[1])], axis=1)
-
     out = {}
     for m in methods:
         family, name = m.split(":")
@@ -129,7 +125,7 @@ def one_run(seed, duration, methods, trajectory):
         t = np.array([r[0] for r in log])
         v = np.array([r[1] for r in log])
         Pv = np.array([r[2] for r in log])
-        v_true = at(t, gt.v_GI)
+        v_true = gt.at(t).v_GI
         u = v_true / np.linalg.norm(v_true, axis=1, keepdims=True)
         err = np.einsum("ti,ti->t", v - v_true, u)
         var = np.einsum("ti,tij,tj->t", u, Pv, u)
@@ -137,7 +133,7 @@ def one_run(seed, duration, methods, trajectory):
         if baselines:
             b_first = np.array([b[0] for b in baselines])
             b_cur = np.array([b[1] for b in baselines])
-            b_true = at(np.array([b[2] for b in baselines]), gt.p_GI) - at(np.array([b[3] for b in baselines]), gt.p_GI)
+            b_true = gt.at([b[2] for b in baselines]).p_GI - gt.at([b[3] for b in baselines]).p_GI
             size = np.linalg.norm(b_true, axis=1)
             res["baseline_first"] = float(np.median(np.linalg.norm(b_first - b_true, axis=1) / size))
             res["baseline_current"] = float(np.median(np.linalg.norm(b_cur - b_true, axis=1) / size))

@@ -210,8 +210,8 @@ def test_initial_pose_covariance_is_P0(name):
     f = MsckfFilter(ds, config, make_variant(name))
     expected = init.P0
     if name == "ideal":   # the yaw inflation is aimed along the true initial state's yaw direction
-        from vins_graph.initial import truth_at, yaw_direction
-        _, p, v, _, _ = truth_at(ds.groundtruth, init.t)
+        from vins_graph.initial import yaw_direction
+        _, p, v, _, _ = ds.groundtruth.state(init.t)
         n_true, n_est = yaw_direction(p, v), yaw_direction(init.p_GI, init.v_GI)
         expected = init.P0 + np.deg2rad(3.0) ** 2 * (np.outer(n_true, n_true) - np.outer(n_est, n_est))
     assert np.abs(f.pose_covariance() - expected[0:6, 0:6]).max() < 1e-14 * np.abs(init.P0).max()

@@ -4,7 +4,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from vins_graph.errors import DatasetError
-from vins_graph.initial import initial_state, make_P0, truth_at
+from vins_graph.initial import initial_state, make_P0
 from vins_graph.io.dataset import Calibration, Dataset, Features, ImuData
 from vins_graph.lie import SO3
 from vins_graph.static_init import StaticConfig, detect_static, gravity_aligned_rotation, static_initialization
@@ -121,7 +121,7 @@ def test_euroc_static_window_ends_at_take_off(euroc):
     # the ground truth (not used by the detector) starts moving at about 5.1 s
     assert 4.5 <= t_rel <= 5.2, t_rel
     assert init.t in set(euroc.frame_times)
-    R, p, v, bg, ba = truth_at(euroc.groundtruth, init.t)
+    R, p, v, bg, ba = euroc.groundtruth.state(init.t)
     assert np.linalg.norm(v) < 0.01, v
     # tilt error ~ |b_a| / g with EuRoC's b_a ~ 0.1 m/s^2
     tilt = np.degrees(np.arccos(np.clip((init.R_GI.T @ [0, 0, 1]) @ (R.T @ [0, 0, 1]), -1, 1)))

@@ -81,17 +81,6 @@ class InitialState:
         return d
 
 
-def truth_at(gt, t):
-    """Ground-truth state at time ``t`` (linear/slerp interpolation)."""
-    from scipy.spatial.transform import Rotation, Slerp
-    if t < gt.t[0] - 1e-9 or t > gt.t[-1] + 1e-9:
-        raise ConfigError(f"time {t:.9f} is outside the ground truth ({gt.t[0]:.3f}..{gt.t[-1]:.3f} s)")
-    t = float(np.clip(t, gt.t[0], gt.t[-1]))
-    R = Slerp(gt.t, Rotation.from_quat(gt.q_GI))([t]).as_matrix()[0]
-    lerp = lambda a: np.array([np.interp(t, gt.t, a[:, i]) for i in range(3)])  # noqa: E731
-    return R, lerp(gt.p_GI), lerp(gt.v_GI), lerp(gt.bg), lerp(gt.ba)
-
-
 def initial_state(dataset, mode="draw", yaw_sigma_deg=1.0, prior: PriorConfig | None = None, t0=None):
     """The estimators' initial state at the first camera frame (or ``t0``).
 
@@ -111,7 +100,7 @@ def initial_state(dataset, mode="draw", yaw_sigma_deg=1.0, prior: PriorConfig | 
         return static_initialization(dataset, yaw_sigma_deg=yaw_sigma_deg, prior=prior)
     if dataset.groundtruth is None:
         raise ConfigError(f"--init {mode} needs ground truth; this dataset has none (use --init data)")
-    R, p, v, bg, ba = truth_at(dataset.groundtruth, t0)
+    R, p, v, bg, ba = dataset.groundtruth.state(t0)
     if mode == "draw":
         seed = dataset.meta.get("seed")
         if seed is None:

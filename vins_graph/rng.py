@@ -5,11 +5,12 @@ so that changing how one stream is used leaves the others unchanged.
 """
 import numpy as np
 
-STREAMS = ("map", "imu", "pixel", "init")
+# appended streams leave the earlier ones unchanged (SeedSequence children are numbered)
+STREAMS = ("map", "imu", "pixel", "init", "trajectory")
 
 
 def streams(seed):
-    """{name: Generator} for the map, IMU noise, pixel noise and initial-state draw."""
+    """{name: Generator} for the map, IMU noise, pixel noise, initial-state draw and seeded trajectories."""
     children = np.random.SeedSequence(int(seed)).spawn(len(STREAMS))
     return {name: np.random.Generator(np.random.PCG64(c)) for name, c in zip(STREAMS, children)}
 

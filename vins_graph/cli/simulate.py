@@ -6,10 +6,11 @@ def add_parser(sub):
     p = sub.add_parser(
         "simulate", help="simulate IMU and camera measurements along a trajectory",
         description="Simulate a visual-inertial dataset (imu.csv, features.csv, groundtruth.csv, landmarks.csv, "
-                    "frames.csv, calibration.yaml) along a built-in trajectory (circle, sine3d, figure8) or a "
+                    "frames.csv, calibration.yaml) along a built-in trajectory (circle, sine3d, figure8, handheld) or a "
                     "trajectory file 'timestamp tx ty tz qx qy qz qw'.")
     p.add_argument("--trajectory", default="circle", metavar="NAME|FILE",
-                   help="circle, sine3d, figure8, or a trajectory file (default: circle)")
+                   help="circle, sine3d, figure8, handheld (seeded walking with head-like rotations), or a "
+                        "trajectory file (default: circle)")
     p.add_argument("--duration", type=_duration, default=60.0, metavar="S",
                    help="seconds, or 'all' for a whole trajectory file; a file is cut to its own length "
                         "(default: 60)")
@@ -21,6 +22,8 @@ def add_parser(sub):
     p.add_argument("--name", default=None, help="dataset name (default: the trajectory's name)")
     p.add_argument("--knot-dt", type=float, default=0.1, metavar="S",
                    help="B-spline knot spacing; smaller follows a trajectory file more closely (default: 0.1)")
+    p.add_argument("--static-start", type=float, default=0.0, metavar="S",
+                   help="rest S seconds at the first pose, then start smoothly within 1 s (default: 0)")
     p.add_argument("--noise-free", action="store_true",
                    help="no IMU noise, constant biases and exact pixels (the calibration keeps the nominal noise)")
     cam = p.add_argument_group("camera")
@@ -92,7 +95,7 @@ def config_from_args(args):
         max_features=args.max_features, fov_deg=args.fov_deg, camera_facing=args.camera_facing,
         distortion=args.distortion, T_IC=None if T_IC is None else np.asarray(T_IC), imu_noise=not args.noise_free,
         landmarks=args.landmarks, min_depth=args.min_depth, max_depth=args.max_depth, name=args.name,
-        knot_dt=args.knot_dt, **kw)
+        knot_dt=args.knot_dt, static_start_s=args.static_start, **kw)
 
 
 def main(args):

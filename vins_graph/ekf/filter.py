@@ -24,11 +24,20 @@ Options (``RunConfig.options``)
     min_depth_m       / max_depth_m  depth limits of a triangulated point (0.1 / 200 m)
     pixel_noise_px    measurement sigma (default: the calibration's)
     triangulation_iterations  Gauss-Newton iterations (default 10)
+    zupt, zupt_*      zero-velocity detection and update (:mod:`vins_graph.zupt`; on by default)
+
+Static frames (:mod:`vins_graph.zupt`): when a frame passes the zero-velocity
+tests against the newest clone, the filter neither propagates the mean nor
+clones (the body has not moved; only the biases' covariance random-walks over
+the interval, as in OpenVINS) and applies the zero-velocity update instead.
+Its Jacobian is taken at the variant's linearization point of the IMU state
+(``variant.imu_point``), so it keeps the variant's unobservable directions.
 
 ``RunResult.info`` holds ``counters`` (features_updated; tracks skipped as
 skipped_short_track, skipped_poor_parallax, skipped_triangulation,
 skipped_chi2; observations_nan; frames_without_features, frames_before_start,
-frames_after_imu; imu_gaps; updates, compressed_updates) and ``timings``
+frames_after_imu; imu_gaps; updates, compressed_updates; zupt_updates, static_frames,
+zupt_rejected_imu, zupt_rejected_disparity, zupt_too_few_features) and ``timings``
 (propagate_s, update_s, per_update_s: one entry per camera frame).
 """
 from __future__ import annotations
@@ -42,27 +51,33 @@ from scipy.stats import chi2
 from ..errors import ConfigError, DatasetError, DivergenceError
 from ..estimators import RunResult, resolve_initial
 from ..io import Estimate
+from .. import zupt
 from ..lie import SO3
-from .imu import ImuNoise, interval
+from .imu import BA, BG, ImuNoise, interval
 from .update import camera_poses, left_nullspace_project, observation_blocks, triangulate
 from .variants import Ends
 
 DEFAULTS = {"clones": 11, "max_imu_gap_s": 0.05, "chi2_gate": 0.95, "min_track": 2, "min_parallax_deg": 0.5,
-            "min_depth_m": 0.1, "max_depth_m": 200.0, "pixel_noise_px": None, "triangulation_iterations": 10}
+            "min_depth_m": 0.1, "max_depth_m": 200.0, "pixel_noise_px": None, "triangulation_iterations": 10,
+            "update_iterations": 1}
 COUNTERS = ("features_updated", "skipped_short_track", "skipped_poor_parallax", "skipped_triangulation",
             "skipped_chi2", "observations_nan", "frames_without_features", "frames_before_start",
-            "frames_after_imu", "imu_gaps", "updates", "compressed_updates")
+            "frames_after_imu", "imu_gaps", "updates", "compressed_updates", "zupt_updates")
 
 
 def parse_options(options):
+    options = dict(options)
+    zopts = zupt.ZuptOptions.take(options)
     unknown = sorted(set(options) - set(DEFAULTS))
     if unknown:
-        raise ConfigError(f"unknown ekf option(s) {', '.join(unknown)}; known: {', '.join(DEFAULTS)}")
-    opts = {**DEFAULTS, **options}
+        known = ", ".join([*DEFAULTS, *zupt.ZuptOptions.NAMES])
+        raise ConfigError(f"unknown ekf option(s) {', '.join(unknown)}; known: {known}")
+    opts = {**DEFAULTS, **options, "zupt": zopts}
     try:
         opts["clones"] = int(opts["clones"])
         opts["min_track"] = int(opts["min_track"])
         opts["triangulation_iterations"] = int(opts["triangulation_iterations"])
+        opts["update_iterations"] = int(opts["update_iterations"])
         for key in ("max_imu_gap_s", "chi2_gate", "min_parallax_deg", "min_depth_m", "max_depth_m"):
             opts[key] = float(opts[key])
     except (TypeError, ValueError) as exc:
@@ -91,7 +106,7 @@ class Clone:
 
 
 class Truth:
-    """Ground-truth lookups for ``ekf:ideal`` (interpolated once, not per call).
+    """Ground-truth lookups for ``ekf:ideal``.
 
     ``align_to = (R0, p0)``: the filter runs in a frame of its own (a static
     initialization sets yaw and position to zero), so the truth is first moved by
@@ -100,11 +115,10 @@ class Truth:
     """
 
     def __init__(self, dataset, t0, align_to=None):
-        from scipy.spatial.transform import Rotation, Slerp
         gt = dataset.groundtruth
         if gt is None:
             raise ConfigError("ekf:ideal evaluates its Jacobians at the ground truth; this dataset has none")
-        self._gt, self._slerp = gt, Slerp(gt.t, Rotation.from_quat(gt.q_GI))
+        self._gt = gt
         lm = dataset.landmarks
         self._lm = {} if lm is None else dict(zip(np.asarray(lm["id"]).tolist(), np.asarray(lm["p_G"], float)))
         self._R_a, self._t_a = np.eye(3), np.zeros(3)
@@ -121,11 +135,9 @@ class Truth:
         gt = self._gt
         if t < gt.t[0] - 1e-9 or t > gt.t[-1] + 1e-9:
             raise ConfigError(f"ekf:ideal needs ground truth at t={t:.9f} (it covers {gt.t[0]:.3f}..{gt.t[-1]:.3f} s)")
-        t = float(np.clip(t, gt.t[0], gt.t[-1]))
-        R = self._slerp([t]).as_matrix()[0]
-        lerp = lambda a: np.array([np.interp(t, gt.t, a[:, i]) for i in range(3)])  # noqa: E731
+        R, p, v, _, _ = gt.state(float(np.clip(t, gt.t[0], gt.t[-1])))
         A = self._R_a
-        return A @ R, A @ lerp(gt.p_GI) + self._t_a, A @ lerp(gt.v_GI)
+        return A @ R, A @ p + self._t_a, A @ v
 
     def landmarks(self, ids):
         """(F, 3) true landmark positions, NaN where unknown."""
@@ -182,7 +194,7 @@ class MsckfFilter:
         align = (init.R_GI, init.p_GI) if init.source == "data" else None
         self.truth = Truth(dataset, init.t, align) if variant.needs_truth else None
         self.frames = _frames(dataset)
-        self.t = float(init.t)
+        self.t = self.t_chain = float(init.t)
         self.R, self.p, self.v = init.R_GI.copy(), init.p_GI.copy(), init.v_GI.copy()
         self.bg, self.ba = init.bg.copy(), init.ba.copy()
         self.P = variant.initial_covariance(init, self.truth)
@@ -194,6 +206,7 @@ class MsckfFilter:
         self.sigma_n = np.array([px / self.calib.fx, px / self.calib.fy])
         self._chi2 = {}
         self.timings = {"propagate_s": 0.0, "update_s": 0.0, "per_update_s": []}
+        self.zupt = zupt.Detector(self.opts["zupt"], self.calib, px) if self.opts["zupt"].zupt else None
 
     # ------------------------------------------------------------ propagation
 
@@ -202,7 +215,8 @@ class MsckfFilter:
         ts, gyro, accel = _imu_segment(self.imu, self.t, t)
         R, p, v, Phi_w, Q_w = interval(self.R, self.p, self.v, self.bg, self.ba, ts, gyro, accel,
                                        self.gravity, self.noise)
-        truth = (self.truth.state(self.t), self.truth.state(t)) if self.truth else (None, None)
+        # the transition chain starts where the last propagation ended (a static frame does not move it)
+        truth = (self.truth.state(self.t_chain), self.truth.state(t)) if self.truth else (None, None)
         ends = Ends(t - self.t, self.gravity, (self.R, self.p, self.v), self.first, (R, p, v), *truth)
         Phi, Q = self.variant.phi(Phi_w, Q_w, ends)
         P = self.P
@@ -211,7 +225,7 @@ class MsckfFilter:
         P[:15, :15] += Q
         self.P = 0.5 * (P + P.T)
         self.R, self.p, self.v, self.t = R, p, v, float(t)
-        self.first = (R, p, v)
+        self.first, self.t_chain = (R, p, v), float(t)
         if self.recorder:
             self.recorder.propagate(Phi)
         self.timings["propagate_s"] += time.perf_counter() - t0
@@ -265,6 +279,61 @@ class MsckfFilter:
         self.timings["per_update_s"].append(dt)
 
     def _update_tracks(self, tracks):
+        first = self._measurement(tracks, gate=True)
+        if first is None:
+            return
+        H, res, kept = first
+        self.counters["features_updated"] += len(kept)
+        iterations = self.opts["update_iterations"]
+        if iterations > 1:
+            H, res = self._iterate(H, res, kept, iterations)
+        if self.recorder:
+            self.recorder.update(H)
+        self.counters["compressed_updates"] += int(len(H) > len(self.P))
+        self._kalman(*self._compress(H, res))
+
+    def _iterate(self, H, res, kept, iterations):
+        """Iterated EKF: relinearize the kept tracks at the updated estimate.
+
+        With ``x_i = x (+) d_i`` the Gauss-Newton step of the update's MAP cost is
+        ``d_i+1 = K_i (r_i + H_i d_i)``, ``K_i = P H_i^T (H_i P H_i^T + I)^-1``, where
+        ``r_i`` and ``H_i`` come from re-triangulating every feature at ``x_i``.
+        Returns the last (H_i, r_i + H_i d_i): the ordinary update with them gives
+        ``x_i+1`` and its covariance.
+        """
+        saved = self._snapshot()
+        rhs = res
+        for _ in range(iterations - 1):
+            d = self._gain(*self._compress(H, rhs))[0]
+            self._inject(d)
+            again = self._measurement(kept, gate=False)
+            self._restore(saved)
+            if again is None or len(again[2]) != len(kept):
+                break
+            H, res = again[0], again[1]
+            rhs = res + H @ d
+        return H, rhs
+
+    def _snapshot(self):
+        return (self.R, self.p, self.v, self.bg, self.ba, [(c.R, c.p) for c in self.clones])
+
+    def _restore(self, saved):
+        self.R, self.p, self.v, self.bg, self.ba, poses = saved
+        for c, (R, p) in zip(self.clones, poses):
+            c.R, c.p = R, p
+
+    def _compress(self, H, res):
+        if len(H) > len(self.P):
+            Qh, H = np.linalg.qr(H)
+            res = Qh.T @ res
+        return H, res
+
+    def _measurement(self, tracks, gate=True):
+        """Whitened, projected rows (H, r) of the tracks at the current clones, and the tracks kept.
+
+        With ``gate`` the tracks are screened (parallax, triangulation, chi-square) and counted;
+        without, every track is expected to pass and None is returned if one does not.
+        """
         o = self.opts
         slot = {c.id: i for i, c in enumerate(self.clones)}
         ids = np.array([fid for fid, _ in tracks])
@@ -285,11 +354,14 @@ class MsckfFilter:
         depth_ok &= np.maximum.reduceat(np.nan_to_num(depth, nan=np.inf), starts) <= o["max_depth_m"]
         finite = np.isfinite(p_f).all(axis=1) & np.logical_and.reduceat(np.isfinite(r).all(axis=1), starts)
         failed = ~poor & ~(converged & depth_ok & finite)
-        self.counters["skipped_poor_parallax"] += int(poor.sum())
-        self.counters["skipped_triangulation"] += int(failed.sum())
         good = ~poor & ~failed
+        if gate:
+            self.counters["skipped_poor_parallax"] += int(poor.sum())
+            self.counters["skipped_triangulation"] += int(failed.sum())
+        elif not good.all():
+            return None
         if not good.any():
-            return
+            return None
 
         # Jacobians at the variant's linearization points
         lin = [self.variant.clone_point(c) for c in self.clones]
@@ -308,7 +380,7 @@ class MsckfFilter:
         r = r * w
 
         dim = len(self.P)
-        blocks = []                                  # (projected rows, residuals, state columns) per length
+        blocks = []                                  # (projected rows, residuals, state columns, tracks)
         chi2_rejected = 0
         for m in np.unique(counts[good]):
             sel = np.flatnonzero(good & (counts == m))
@@ -321,49 +393,53 @@ class MsckfFilter:
             Ho, ro = left_nullspace_project(Hx, Hf, rr)
             cols = (15 + 6 * obs_slot[oi])[:, :, None] + np.arange(6)[None, None, :]
             cols = cols.reshape(len(sel), 6 * m)
-            P_sub = self.P[cols[:, :, None], cols[:, None, :]]
-            S = Ho @ P_sub @ np.transpose(Ho, (0, 2, 1)) + np.eye(2 * m - 3)
-            d2 = np.einsum("fi,fi->f", ro, np.linalg.solve(S, ro[:, :, None])[:, :, 0])
-            ok = d2 < self._threshold(2 * m - 3)
+            if gate:
+                P_sub = self.P[cols[:, :, None], cols[:, None, :]]
+                S = Ho @ P_sub @ np.transpose(Ho, (0, 2, 1)) + np.eye(2 * m - 3)
+                d2 = np.einsum("fi,fi->f", ro, np.linalg.solve(S, ro[:, :, None])[:, :, 0])
+                ok = d2 < self._threshold(2 * m - 3)
+            else:
+                ok = np.ones(len(sel), dtype=bool)
             chi2_rejected += int((~ok).sum())
             if ok.any():
-                blocks.append((Ho[ok], ro[ok], cols[ok]))
-        self.counters["skipped_chi2"] += chi2_rejected
+                blocks.append((Ho[ok], ro[ok], cols[ok], sel[ok]))
+        if gate:
+            self.counters["skipped_chi2"] += chi2_rejected
         if not blocks:
-            return
+            return None
         n_rows = sum(b[0].shape[0] * b[0].shape[1] for b in blocks)
         H = np.zeros((n_rows, dim))
         res = np.empty(n_rows)
         row = 0
-        for Ho, ro, cols in blocks:
+        for Ho, ro, cols, _ in blocks:
             F, k = ro.shape
             rows = row + np.arange(F * k).reshape(F, k)
             H[rows[:, :, None], cols[:, None, :]] = Ho
             res[rows] = ro
             row += F * k
-        self.counters["features_updated"] += sum(len(b[1]) for b in blocks)
-        if self.recorder:
-            self.recorder.update(H)
-        if len(H) > dim:
-            Qh, H = np.linalg.qr(H)
-            res = Qh.T @ res
-            self.counters["compressed_updates"] += 1
-        self._kalman(H, res)
+        kept = [tracks[i] for b in blocks for i in b[3]]
+        return H, res, kept
 
-    def _kalman(self, H, res):
+    def _gain(self, H, res):
+        """(dx, P+) of the Kalman update with whitened rows."""
         P = self.P
         HP = H @ P
         S = HP @ H.T + np.eye(len(H))
         K = np.linalg.solve(S, HP).T
-        dx = K @ res
         P = P - K @ HP
-        self.P = 0.5 * (P + P.T)
-        self.counters["updates"] += 1
+        return K @ res, 0.5 * (P + P.T)
+
+    def _inject(self, dx):
         self.R, self.p, self.v = self.coords.inject_imu(self.R, self.p, self.v, dx[:15])
         self.bg = self.bg + dx[9:12]
         self.ba = self.ba + dx[12:15]
         for i, c in enumerate(self.clones):
             c.R, c.p = self.coords.inject_clone(c.R, c.p, dx[15 + 6 * i:21 + 6 * i])
+
+    def _kalman(self, H, res, counter="updates"):
+        dx, self.P = self._gain(H, res)
+        self.counters[counter] += 1
+        self._inject(dx)
         shift = self.variant.first_estimate_shift(dx)
         if shift is not None:
             for c in self.clones:
@@ -392,7 +468,56 @@ class MsckfFilter:
         Minv = np.linalg.inv(M)
         return Minv @ self.P[0:6, 0:6] @ Minv.T
 
+    # ------------------------------------------------------------ zero velocity
+
+    def _static_reference(self, ids, uv):
+        """Pixels (now, at the newest clone) of the features seen in both frames."""
+        newest = self.clones[-1].id
+        pairs = [(i, self.tracks[fid][-1][1:]) for i, fid in enumerate(ids.tolist())
+                 if fid in self.tracks and self.tracks[fid][-1][0] == newest]
+        f = np.array([self.calib.fx, self.calib.fy])
+        now = np.array([uv[i] for i, _ in pairs]).reshape(-1, 2) * f
+        ref = np.array([q for _, q in pairs]).reshape(-1, 2) * f
+        return ref, now
+
+    def _zero_velocity(self, t, ids, uv):
+        """Zero-velocity test and update at frame t; True when the frame was static (nothing else to do)."""
+        if self.zupt is None or not self.clones or t <= self.t + 1e-12:
+            return False
+        ref, now = self._static_reference(ids, uv)
+        if not self.zupt.features_static(ref, now):
+            return False
+        ts, gyro, accel = _imu_segment(self.imu, self.t, t)
+        T, g_mean, a_mean = zupt.interval_means(ts, gyro, accel)
+        P = self.P.copy()
+        P[BG, BG] += self.noise.sbg2 * T * np.eye(3)
+        P[BA, BA] += self.noise.sba2 * T * np.eye(3)
+        r = zupt.residual(self.R, self.v, self.bg, self.ba, g_mean, a_mean, self.gravity)
+        truth = self.truth.state(self.t_chain) if self.truth else None
+        R_lin, _, v_lin = self.variant.imu_point((self.R, self.p, self.v), self.first, truth)
+        H_w = np.zeros((zupt.ROWS, len(P)))
+        H_w[:, :15] = zupt.jacobian_world(R_lin, v_lin, self.gravity)
+        H = H_w.copy()
+        H[:, :15] = H_w[:, :15] @ np.linalg.inv(self.coords.imu_map(self.p, self.v))
+        var = zupt.noise_variances(self.calib, T, self.zupt.opts)
+        if not self.zupt.imu_static(r, H, P, var):
+            return False
+        # the body has not moved: no mean propagation, no clone; the biases random-walk over T
+        t0 = time.perf_counter()
+        self.P, self.t = P, float(t)
+        w = 1.0 / np.sqrt(var)
+        if self.recorder:
+            self.recorder.update(H * w[:, None])
+        self._kalman(H * w[:, None], r * w, counter="zupt_updates")
+        self.timings["update_s"] += time.perf_counter() - t0
+        return True
+
     def step(self, t, ids, uv):
+        if self._zero_velocity(t, ids, uv):
+            seen = set(ids.tolist())
+            self.update([fid for fid in self.tracks if fid not in seen])
+            self.check()
+            return
         if t > self.t + 1e-12:
             self.propagate_to(t)
         self.augment()
@@ -431,8 +556,12 @@ class MsckfFilter:
                        np.array([SO3.to_quat(r[1]) for r in rows]), np.array([r[3] for r in rows]),
                        np.array([r[4] for r in rows]), np.array([r[5] for r in rows]),
                        np.array([r[6] for r in rows]))
-        info = {"counters": dict(self.counters), "variant": self.variant.name,
-                "error_coordinates": self.coords.name, "options": self.opts,
+        counters = dict(self.counters)
+        if self.zupt is not None:
+            counters.update(self.zupt.counts)
+        opts = {**self.opts, "zupt": self.opts["zupt"].as_dict()}
+        info = {"counters": counters, "variant": self.variant.name,
+                "error_coordinates": self.coords.name, "options": opts,
                 "timings": {"propagate_s": self.timings["propagate_s"], "update_s": self.timings["update_s"],
                             "per_update_s": self.timings["per_update_s"]}}
         return RunResult(estimate=est, info=info)

@@ -168,6 +168,14 @@ class Std:
         """World translation that moves every first estimate after an update with ``dx`` (None: none)."""
         return None
 
+    def imu_point(self, current, first, truth):
+        """(R, p, v) at which Jacobians of the IMU state itself are taken (the zero-velocity update).
+
+        ``current`` is the estimate, ``first`` the propagated estimate the transition chain
+        started from (its unobservable basis), ``truth`` the true state or None.
+        """
+        return current
+
     def start_basis(self, first, truth):
         """Unobservable basis of the initial IMU state in this variant's chain."""
         return self.coords.basis(first[1], first[2])
@@ -189,6 +197,9 @@ class Fej(Std):
 
     def clone_point(self, clone):
         return clone.R_first, clone.p_first
+
+    def imu_point(self, current, first, truth):
+        return first
 
     def feature_point(self, p_f, feature_ids, truth, anchors):
         # the triangulated point, kept where it is in its anchor clone's frame but placed with the
@@ -256,6 +267,9 @@ class Ideal(Std):
     def clone_point(self, clone):
         return clone.R_true, clone.p_true
 
+    def imu_point(self, current, first, truth):
+        return truth
+
     def feature_point(self, p_f, feature_ids, truth, anchors):
         return truth.landmarks(feature_ids)
 
@@ -284,6 +298,9 @@ def _min_frobenius(A, u, w):
 
 class Oc(Std):
     name = "oc"
+
+    def imu_point(self, current, first, truth):
+        return first      # the basis N is the one of the last propagated estimate
 
     def phi(self, Phi_w, Q_w, ends):
         # N_k from the previous propagated estimate (first), N_k+1 from this one (end)

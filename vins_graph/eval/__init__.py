@@ -10,12 +10,12 @@ the estimate.csv convention) and :mod:`vins_graph.eval.runs` (Monte-Carlo).
 """
 from .align import METHODS as ALIGN_METHODS
 from .align import Alignment, align
-from .associate import Association, associate, interpolate_poses
+from .associate import Association, associate
 from .errors import EvalError
 from .evaluate import EvalResult, PerTime, evaluate
 from .metrics import DEFAULT_SEGMENTS_M, default_segments, nees, path_length, pose_errors, rpe, rpe_pairs
 from .runs import RunsAverage, anees_bounds, average_runs
 
-__all__ = ["ALIGN_METHODS", "Alignment", "align", "Association", "associate", "interpolate_poses", "EvalError",
+__all__ = ["ALIGN_METHODS", "Alignment", "align", "Association", "associate", "EvalError",
            "EvalResult", "PerTime", "evaluate", "DEFAULT_SEGMENTS_M", "default_segments", "nees",
            "path_length", "pose_errors", "rpe", "rpe_pairs", "RunsAverage", "anees_bounds", "average_runs"]

@@ -1,7 +1,8 @@
 """Timestamp association: the ground truth interpolated at the estimate's times.
 
-Positions are interpolated linearly and orientations by slerp between the two
-ground-truth samples that bracket each estimate time.  Estimate rows outside
+The ground truth is interpolated by :mod:`vins_graph.io.interpolate` (slerp;
+positions cubic Hermite with the ground truth's velocities where it has them,
+else linear) between the two samples that bracket each estimate time.  Estimate rows outside
 the ground truth's time span (or outside an optional ``[t_start, t_end]``
 window, absolute times in the files' time base) are dropped and counted, and
 so are rows that fall in a ground-truth interval longer than ``max_gap_s``
@@ -12,8 +13,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
+from ..io.interpolate import interpolate_states
 from .errors import EvalError
 
 
@@ -47,15 +49,6 @@ class Association:
                 "dropped_in_groundtruth_gaps": self.dropped_gap}
 
 
-def interpolate_poses(t_ref, p_ref, R_ref: Rotation, t):
-    """Poses of a trajectory at times ``t`` inside ``[t_ref[0], t_ref[-1]]``.
-
-    Linear in position, slerp in orientation; exact at the samples.
-    """
-    p = np.column_stack([np.interp(t, t_ref, p_ref[:, k]) for k in range(3)])
-    return p, Slerp(t_ref, R_ref)(t)
-
-
 def associate(estimate, groundtruth, *, t_start=None, t_end=None, max_gap_s=None) -> Association:
     """Pair each estimate row with the ground truth interpolated at its time.
 
@@ -87,8 +80,9 @@ def associate(estimate, groundtruth, *, t_start=None, t_end=None, max_gap_s=None
             + (f" outside ground-truth gaps longer than {max_gap_s} s" if max_gap_s is not None else "")
             + f"; the estimate spans [{t_est[0]:.9f}, {t_est[-1]:.9f}] s")
     t = t_est[index]
-    p_true, R_true = interpolate_poses(t_gt, np.asarray(groundtruth.p_GI, dtype=float),
-                                       Rotation.from_quat(groundtruth.q_GI), t)
+    v_gt = getattr(groundtruth, "v_GI", None)
+    p_true, q_true, _ = interpolate_states(t_gt, t, groundtruth.p_GI, groundtruth.q_GI, v_gt)
+    R_true = Rotation.from_quat(q_true)
     cov = None if estimate.cov is None else np.asarray(estimate.cov, dtype=float)[index]
     return Association(t=t, index=index, p_GI_est=np.asarray(estimate.p_GI, dtype=float)[index],
                        R_GI_est=Rotation.from_quat(np.asarray(estimate.q_GI)[index]),

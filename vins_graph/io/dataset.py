@@ -169,6 +169,22 @@ class GroundTruth:
     bg: np.ndarray          # (N, 3)
     ba: np.ndarray          # (N, 3)
 
+    def at(self, t):
+        """The ground truth at times ``t`` (clipped to its span), by :mod:`vins_graph.io.interpolate`."""
+        from .interpolate import interpolate_states
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        p, q, v, bg, ba = interpolate_states(self.t, t, self.p_GI, self.q_GI, self.v_GI, (self.bg, self.ba))
+        return GroundTruth(np.clip(t, self.t[0], self.t[-1]), p, q, v, bg, ba)
+
+    def state(self, t):
+        """``(R_GI, p_GI, v_GI, b_g, b_a)`` at one time inside the ground truth's span."""
+        from ..errors import ConfigError
+        if t < self.t[0] - 1e-9 or t > self.t[-1] + 1e-9:
+            raise ConfigError(f"time {t:.9f} is outside the ground truth ({self.t[0]:.3f}..{self.t[-1]:.3f} s)")
+        g = self.at([t])
+        from scipy.spatial.transform import Rotation
+        return Rotation.from_quat(g.q_GI[0]).as_matrix(), g.p_GI[0], g.v_GI[0], g.bg[0], g.ba[0]
+
 
 @dataclass
 class Dataset:

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from ..errors import ConfigError
 from ..frontend.klt import undistort_pixels
@@ -160,8 +160,8 @@ def camera_poses(dataset, times):
     gt = dataset.groundtruth
     if gt is None:
         raise ConfigError("rendering images needs a dataset with ground truth")
-    R_GI = Slerp(gt.t, Rotation.from_quat(gt.q_GI))(times).as_matrix()
-    p_GI = np.column_stack([np.interp(times, gt.t, gt.p_GI[:, i]) for i in range(3)])
+    at = gt.at(times)
+    R_GI, p_GI = Rotation.from_quat(at.q_GI).as_matrix(), at.p_GI
     T_IC = dataset.calibration.T_IC
     return R_GI @ T_IC[:3, :3], p_GI + R_GI @ T_IC[:3, 3]
 

@@ -43,7 +43,7 @@ def default_T_IC():
 
 @dataclass
 class SimConfig:
-    trajectory: str = "circle"          # built-in name (circle, sine3d, figure8) or trajectory file
+    trajectory: str = "circle"          # built-in name (circle, sine3d, figure8, handheld) or trajectory file
     duration: float | None = 60.0       # seconds; None or longer than a file = the whole file
     seed: int = 0
     imu_rate_hz: float = 400.0
@@ -65,9 +65,11 @@ class SimConfig:
     landmarks: str = "auto"             # auto | structure | generated
     min_depth: float = 0.5
     max_depth: float = 15.0
-    generated_depth: tuple = (1.0, 10.0)  # depth range of generated points (within min/max depth)
+    generated_depth: tuple | None = None  # depth range of generated points (within min/max depth);
+    #                                       None: (0.8, 6) m indoors for handheld, else (1, 10) m
     gravity: float = 9.81
     knot_dt: float = 0.1                # B-spline knot spacing, seconds
+    static_start_s: float = 0.0         # rest this long at the first pose, then start smoothly (1 s ramp)
     name: str | None = None             # dataset name (default: the trajectory's name)
 
     def resolved_T_IC(self):
@@ -105,6 +107,11 @@ class SimConfig:
                 raise ConfigError(f"{name} must have 3 components, got {getattr(self, name)!r}")
         if not self.knot_dt > 0:
             raise ConfigError(f"knot_dt must be positive, got {self.knot_dt}")
+        if not self.static_start_s >= 0:
+            raise ConfigError(f"static_start_s must be >= 0, got {self.static_start_s}")
+        depth = self.generated_depth
+        if depth is not None and (np.shape(depth) != (2,) or not 0 < float(depth[0]) < float(depth[1])):
+            raise ConfigError(f"generated_depth must be two depths 0 < near < far, got {depth!r}")
 
     def calibration(self) -> Calibration:
         intr = dict(EUROC_CAM0)
@@ -132,17 +139,19 @@ class Trajectory:
     info: dict = field(default_factory=dict)
 
 
-def load_trajectory(spec, duration, R_IC, facing="inward", knot_dt=0.1) -> Trajectory:
+def load_trajectory(spec, duration, R_IC, facing="inward", knot_dt=0.1, rng=None) -> Trajectory:
     """A built-in name or a trajectory file -> :class:`Trajectory`.
 
-    Unknown names raise :class:`ConfigError` listing the built-ins; bad files
-    raise :class:`DatasetError` naming the file and line.
+    ``rng`` drives the seeded built-ins (``handheld``).  Unknown names raise
+    :class:`ConfigError` listing the built-ins; bad files raise
+    :class:`DatasetError` naming the file and line.
     """
     spec = str(spec)
     if spec in trajectories.BUILTIN:
         if duration is None:
             raise ConfigError(f"a built-in trajectory ({spec}) needs a duration")
-        return Trajectory(trajectories.builtin_spline(spec, duration, R_IC, facing, knot_dt), spec, "builtin")
+        spline = trajectories.builtin_spline(spec, duration, R_IC, facing, knot_dt, rng)
+        return Trajectory(spline, spec, "builtin")
     path = Path(spec)
     if path.exists() or path.suffix or "/" in spec or "\\" in spec:
         spline, t0, span = trajectories.file_spline(path, knot_dt)
@@ -163,9 +172,14 @@ def simulate(config: SimConfig | None = None) -> Dataset:
     cfg = config or SimConfig()
     cfg.check()
     calib = cfg.calibration()
-    traj = load_trajectory(cfg.trajectory, cfg.duration, calib.T_IC[:3, :3], cfg.camera_facing, cfg.knot_dt)
-    duration = cfg.duration if traj.duration is None else min(cfg.duration or np.inf, traj.duration)
     rng = streams(cfg.seed)
+    traj = load_trajectory(cfg.trajectory, cfg.duration, calib.T_IC[:3, :3], cfg.camera_facing, cfg.knot_dt,
+                           rng["trajectory"])
+    if cfg.static_start_s > 0:
+        traj.spline = trajectories.StaticStart(traj.spline, cfg.static_start_s)
+        if traj.duration is not None:
+            traj.duration = traj.spline.t_end
+    duration = cfg.duration if traj.duration is None else min(cfg.duration or np.inf, traj.duration)
 
     # samples t_k = k / rate for k < duration * rate: 60 s at 400 Hz is 24,000 samples
     n_imu = int(np.floor(duration * cfg.imu_rate_hz + 1e-6))
@@ -193,8 +207,12 @@ def simulate(config: SimConfig | None = None) -> Dataset:
     points = None
     if mode == "structure":
         points = scene.structure_points(rng["map"], camera, poses, cfg.max_features, cfg.min_depth, cfg.max_depth)
+    depth = cfg.generated_depth
+    if depth is None:
+        handheld = traj.source == "builtin" and traj.name == "handheld"
+        depth = trajectories.HANDHELD_DEPTH if handheld else (1.0, 10.0)
     obs = scene.track(camera_times, poses, camera, rng["map"], cfg.max_features, cfg.min_depth, cfg.max_depth,
-                      points, cfg.generated_depth)
+                      points, tuple(depth))
     uv = obs.uv.copy()
     noise = rng["pixel"].standard_normal(uv.shape)
     if cfg.pixel_noise:
@@ -209,7 +227,8 @@ def simulate(config: SimConfig | None = None) -> Dataset:
             "min_depth": float(cfg.min_depth), "max_depth": float(cfg.max_depth),
             "imu_noise": bool(cfg.imu_noise), "pixel_noise": bool(cfg.pixel_noise),
             "bg0": [float(x) for x in cfg.bg0], "ba0": [float(x) for x in cfg.ba0],
-            "knot_dt": float(cfg.knot_dt), "file_time_offset": float(traj.t_offset)}
+            "knot_dt": float(cfg.knot_dt), "file_time_offset": float(traj.t_offset),
+            "static_start_s": float(cfg.static_start_s)}
     return Dataset(
         calibration=calib,
         imu=ImuData(t, gyro, accel),

@@ -13,6 +13,15 @@ Built-ins (times from 0, world z up, body x forward unless stated):
 ``figure8``
     A lemniscate (5 m x 2.5 m) with gentle height change, yaw along the
     velocity and a 5 degree roll wobble.
+``handheld``
+    Seeded walking with a hand-held or head-worn camera, in a room of about
+    8 m x 6 m (see :func:`handheld_poses`): walking speed 0.6-1.3 m/s with a
+    step bounce, a vertical bob at the step frequency and a sway at the stride
+    frequency, and head-like glances (minimum-jerk yaw turns of 17-57 deg in
+    0.4-0.75 s, pitch nods).  Over 60 s (seeds 0-4): median speed 0.96-1.02 m/s,
+    gyro norm median 0.5-0.6 rad/s and 99th percentile 2.5-2.8 rad/s,
+    specific-force norm up to 13-14 m/s^2 (dynamic acceleration up to
+    4-5 m/s^2).  Generated landmarks at indoor depths (0.8-6 m) by default.
 
 A trajectory file holds ``timestamp tx ty tz qx qy qz qw`` per line (TUM
 order, ``T_GI`` of the body, space or comma separated, ``#`` lines skipped,
@@ -24,14 +33,16 @@ times are shifted so that the simulation starts at 0.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from ..errors import ConfigError, DatasetError
 from ..io.estimate import read_tum
+from ..io.interpolate import interpolate_states
 from ..lie import SE3
 from .bspline import SE3Spline
 
-BUILTIN = ("circle", "sine3d", "figure8")
+BUILTIN = ("circle", "sine3d", "figure8", "handheld")
+SEEDED = ("handheld",)          # built-ins whose motion depends on the seed
 
 CIRCLE_RADIUS = 5.0
 CIRCLE_SPEED = 0.6
@@ -78,11 +89,116 @@ def figure8_poses(t):
     return _ypr(_heading(v), np.zeros_like(t), np.deg2rad(5) * np.sin(2 * w * t)), p
 
 
-def builtin_spline(name, duration, R_IC, facing="inward", knot_dt=0.1):
-    """Spline of a built-in trajectory covering ``[0, duration]``."""
+def _lowpass(x, tau_s, dt):
+    """Two cascaded first-order low-pass filters (causal: a prefix of x gives a prefix of the output)."""
+    from scipy.signal import lfilter
+    a = dt / (tau_s + dt)
+    for _ in range(2):
+        x = lfilter([a], [1.0, a - 1.0], x, axis=0)
+    return x
+
+
+def _min_jerk(s):
+    s = np.clip(s, 0.0, 1.0)
+    return s**3 * (10.0 - 15.0 * s + 6.0 * s * s)
+
+
+HANDHELD_ROOM = (4.0, 3.0)      # semi-axes of the ellipse the walk stays in (m)
+HANDHELD_HEIGHT = 1.4           # camera height (m)
+HANDHELD_DEPTH = (0.8, 6.0)     # generated landmark depths (m)
+
+
+def handheld_poses(t, rng, dt=0.01):
+    """Seeded walking motion with head-like rotations, sampled at times ``t`` (>= -1 s).
+
+    The motion is built on a 100 Hz grid from ``t = -1 s`` and interpolated at ``t``:
+
+    * walking speed: a slowly varying level in (0.6, 1.3) m/s (white noise
+      low-passed at 2 s through a logistic squash) times ``1 + 0.12 sin``
+      at the step frequency ``f`` (drawn in 1.7-2.1 Hz);
+    * heading: a low-passed random turn rate (0.5 rad/s at 1.5 s), plus a
+      steering term once the walker leaves the inner 60 % of an 8 m x 6 m
+      ellipse;
+    * height ``1.4 m + 3 cm sin(2 pi f t)`` (the bob of each step) plus a slow
+      5 cm drift; a 2 cm sideways sway at the stride frequency ``f / 2``;
+    * head glances: after holds of 0.6-2.5 s, the yaw offset from the heading
+      moves by 0.3-1.0 rad (within +-1.2 rad) with a minimum-jerk profile
+      over 0.4-0.75 s, and the pitch to a new nod in (-20, 14) deg;
+    * pitch also bobs 1.5 deg with each step, roll sways 3 deg with each
+      stride plus a slow random 4 deg.
+
+    Every random signal is causal (low-pass filters running forward), so a
+    shorter duration gives a prefix of a longer one with the same seed.
+    """
+    t = np.asarray(t, dtype=float)
+    t_lo = -1.0
+    n = int(np.ceil((t.max() - t_lo) / dt)) + 2
+    grid = t_lo + np.arange(n) * dt
+    glance_rng = np.random.default_rng(rng.integers(2**63))
+    f_step = rng.uniform(1.7, 2.1)
+    psi0 = rng.uniform(-np.pi, np.pi)
+    white = rng.standard_normal((n, 4))          # one draw, row by row: prefix-stable
+
+    def noise(col, tau_s, std):
+        # white noise through the two-pole low-pass, scaled to standard deviation ``std``
+        a = dt / (tau_s + dt)
+        b2 = (1.0 - a) ** 2
+        var = a**4 * (1.0 + b2) / (1.0 - b2) ** 3
+        return std * _lowpass(white[:, col], tau_s, dt) / np.sqrt(var)
+
+    level = 0.6 + 0.9 / (1.0 + np.exp(-4.0 * (noise(0, 2.0, 0.25) - 0.1)))
+    phase = 2 * np.pi * f_step * grid
+    speed = level * (1.0 + 0.12 * np.sin(phase))
+    turn = noise(1, 1.5, 0.3)
+    room = np.asarray(HANDHELD_ROOM)
+    psi = np.empty(n)
+    xy = np.zeros((n, 2))
+    psi[0] = psi0
+    for k in range(n - 1):
+        q = xy[k] / room
+        r = np.hypot(q[0], q[1])
+        steer = 0.0
+        if r > 0.6:
+            toward = np.arctan2(-xy[k, 1], -xy[k, 0])
+            steer = 1.5 * (r - 0.6) / 0.4 * np.angle(np.exp(1j * (toward - psi[k])))
+        psi[k + 1] = psi[k] + (turn[k] + steer) * dt
+        xy[k + 1] = xy[k] + speed[k] * dt * np.array([np.cos(psi[k]), np.sin(psi[k])])
+    psi = _lowpass(psi - psi0, 0.08, dt) + psi0
+    xy = _lowpass(xy, 0.05, dt)
+    left = np.column_stack([-np.sin(psi), np.cos(psi)])
+    xy = xy + 0.02 * np.sin(phase / 2)[:, None] * left
+    z = HANDHELD_HEIGHT + 0.035 * np.sin(phase) + noise(2, 3.0, 0.03)
+
+    glance, nod = np.zeros(n), np.zeros(n)
+    tk, yaw_off, pitch_off = t_lo, 0.0, 0.0
+    while tk < grid[-1]:
+        hold = glance_rng.uniform(0.4, 2.0)
+        new_yaw = np.clip(yaw_off + glance_rng.choice([-1.0, 1.0]) * glance_rng.uniform(0.3, 1.2), -1.2, 1.2)
+        dur = 0.25 + 0.35 * abs(new_yaw - yaw_off)        # larger glances last longer, as saccades do
+        new_pitch = glance_rng.uniform(np.deg2rad(-20), np.deg2rad(14))
+        s = _min_jerk((grid - tk - hold) / dur)
+        m = grid >= tk
+        glance[m] = yaw_off + (new_yaw - yaw_off) * s[m]
+        nod[m] = pitch_off + (new_pitch - pitch_off) * s[m]
+        yaw_off, pitch_off = new_yaw, new_pitch
+        tk += hold + dur
+    yaw = psi + glance
+    pitch = nod + np.deg2rad(2.0) * np.sin(phase)
+    roll = np.deg2rad(4.0) * np.sin(phase / 2) + noise(3, 2.0, np.deg2rad(2.0))
+    lerp = lambda a: np.interp(t, grid, a)  # noqa: E731
+    p = np.column_stack([lerp(xy[:, 0]), lerp(xy[:, 1]), lerp(z)])
+    return _ypr(lerp(yaw), lerp(pitch), lerp(roll)), p
+
+
+def builtin_spline(name, duration, R_IC, facing="inward", knot_dt=0.1, rng=None):
+    """Spline of a built-in trajectory covering ``[0, duration]``; ``rng`` drives the seeded ones."""
     n = int(np.ceil(duration / knot_dt)) + 3
     tau = (np.arange(n) - 1) * knot_dt
-    if name == "circle":
+    if name == "handheld":
+        if rng is None:
+            raise ConfigError("the handheld trajectory is seeded: pass a random generator")
+        R, p = handheld_poses(tau, rng)
+    elif name == "circle":
         R, p = circle_poses(tau, R_IC, facing)
     elif name == "sine3d":
         R, p = sine3d_poses(tau)
@@ -91,6 +207,44 @@ def builtin_spline(name, duration, R_IC, facing="inward", knot_dt=0.1):
     else:
         raise ConfigError(f"unknown trajectory {name!r}: use one of {', '.join(BUILTIN)} or a trajectory file")
     return SE3Spline(R, p, 0.0, knot_dt)
+
+
+class StaticStart:
+    """A trajectory that rests for ``static_s`` seconds, then starts smoothly into ``inner``.
+
+    Time warp ``T(t) = inner(s(t))``: ``s = 0`` while at rest, then the speed
+    ``s'`` rises from 0 to 1 over ``ramp_s`` with a minimum-jerk profile
+    ``s'(u) = 10 u^3 - 15 u^4 + 6 u^5`` (``u = (t - static_s) / ramp_s``), so
+    velocity, acceleration and body rates stay continuous::
+
+        v = P'(s) s',   a = P''(s) s'^2 + P'(s) s'',   omega = Omega(s) s',
+        alpha = Alpha(s) s'^2 + Omega(s) s''
+
+    At rest the body keeps the inner trajectory's first pose.
+    """
+
+    def __init__(self, inner, static_s, ramp_s=1.0):
+        self.inner, self.static_s, self.ramp_s = inner, float(static_s), float(ramp_s)
+        self.t_start = inner.t_start
+        self.t_end = inner.t_end + self.static_s + 0.5 * self.ramp_s
+
+    def warp(self, t):
+        """(s, s', s'') at times t."""
+        u = np.clip((np.asarray(t, float) - self.t_start - self.static_s) / self.ramp_s, 0.0, 1.0)
+        after = np.asarray(t, float) - self.t_start - self.static_s - self.ramp_s
+        s = np.where(after > 0, 0.5 * self.ramp_s + after, self.ramp_s * (2.5 * u**4 - 3 * u**5 + u**6))
+        ds = 10 * u**3 - 15 * u**4 + 6 * u**5
+        dds = (30 * u**2 - 60 * u**3 + 30 * u**4) / self.ramp_s
+        return self.t_start + s, ds, dds
+
+    def evaluate(self, t):
+        from .bspline import SplineState
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        s, ds, dds = self.warp(t)
+        st = self.inner.evaluate(s)
+        d1, d2 = ds[:, None], dds[:, None]
+        return SplineState(t, st.R_GI, st.p_GI, st.v_G * d1, st.a_G * d1**2 + st.v_G * d2, st.omega_I * d1,
+                           st.alpha_I * d1**2 + st.omega_I * d2)
 
 
 def read_trajectory_file(path):
@@ -125,8 +279,8 @@ def file_spline(path, knot_dt=0.1):
         raise DatasetError(path, f"trajectory spans {span:.3g} s; timestamps must be seconds (nanoseconds?)")
     tau = np.arange(n_seg + 2) * knot_dt  # knots 0 .. n_seg+1 (the last may pass the end: clamp)
     tau_c = np.minimum(tau, span)
-    R_knot = Slerp(t, Rotation.from_quat(q))(tau_c).as_matrix()
-    p_knot = np.column_stack([np.interp(tau_c, t, p[:, i]) for i in range(3)])
+    p_knot, q_knot, _ = interpolate_states(t, tau_c, p, q)
+    R_knot = Rotation.from_quat(q_knot).as_matrix()
     if tau[-1] > span:
         # extrapolate the last knot linearly instead of clamping (keeps the velocity)
         R_knot[-1], p_knot[-1] = _extrapolate(R_knot[-3], p_knot[-3], R_knot[-2], p_knot[-2])

@@ -42,7 +42,13 @@ def _timing_summary(timing):
 
 
 def _result(sm, opts, **extra_info):
-    info = {"options": {k: v for k, v in vars(opts).items() if k != "extra"}, "counters": sm.counters,
+    counters = dict(sm.counters)
+    detector = getattr(sm, "detector", None)
+    if detector is not None:
+        counters.update(detector.counts)
+    options = {k: v for k, v in vars(opts).items() if k not in ("extra", "zupt")}
+    options.update(opts.zupt.as_dict())
+    info = {"options": options, "counters": counters,
             "timing": _timing_summary(sm.timing), "keyframes": len(sm.online), **extra_info}
     smoothed = rows_to_estimate([sm.smoothed[k] for k in sorted(sm.smoothed)])
     return RunResult(rows_to_estimate(sm.online), info, extra={"estimate_smoothed": smoothed})

@@ -20,6 +20,7 @@ import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
 from ..errors import ConfigError, DatasetError
+from ..zupt import ZuptOptions
 
 DIMS = {"x": 6, "v": 3, "b": 6}
 
@@ -82,6 +83,9 @@ class Options:
     refine_points       refine each smart factor's triangulation by Gauss-Newton (on), so
                         that its error is the reprojection error at the optimal point,
                         which its Schur-complement Hessian assumes
+    zupt, zupt_*        smoother:*: zero-velocity detection (:mod:`vins_graph.zupt`); a static
+                        keyframe gets a zero-motion factor to the previous one and a zero
+                        body-velocity factor (:mod:`factors.zero_velocity`)
     """
     lag: int = 10
     max_iterations: int = 1
@@ -101,15 +105,19 @@ class Options:
     refine_points: bool = True
     solver: str = "gn"
     max_step: float = 0.5
+    zupt: ZuptOptions = field(default_factory=ZuptOptions)
     extra: dict = field(default_factory=dict)
 
     @classmethod
     def from_dict(cls, d):
-        names = set(cls.__dataclass_fields__) - {"extra"}
+        d = dict(d)
+        zupt = ZuptOptions.take(d)
+        names = set(cls.__dataclass_fields__) - {"extra", "zupt"}
         unknown = sorted(set(d) - names)
         if unknown:
-            raise ConfigError(f"unknown smoother option(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}")
-        opts = cls(**d)
+            known = ", ".join(sorted([*names, *ZuptOptions.NAMES]))
+            raise ConfigError(f"unknown smoother option(s) {', '.join(unknown)}; known: {known}")
+        opts = cls(**d, zupt=zupt)
         if int(opts.lag) < 2:
             raise ConfigError(f"lag must be >= 2 keyframes, got {opts.lag}")
         if opts.solver not in ("gn", "lm"):
@@ -160,6 +168,16 @@ class ImuStream:
         if dts[worst] > max_gap_s:
             raise DatasetError(source, f"IMU gap of {dts[worst]:.3f} s after t={self.t[worst]:.9f} is longer than "
                                        f"max_imu_gap_s={max_gap_s} s", row=worst + 2)
+
+    def segment(self, t0, t1):
+        """(times, gyro, accel) of the held samples covering [t0, t1], as :meth:`preintegrate` uses them."""
+        i0 = max(int(np.searchsorted(self.t, t0, side="right")) - 1, 0)
+        i1 = max(int(np.searchsorted(self.t, t1, side="left")), i0 + 1)
+        t = np.clip(self.t[i0:i1 + 1], t0, t1)
+        t[0], t[-1] = t0, t1
+        # zero-order hold: sample i holds over [t_i, t_i+1); repeat it at the right end of its interval
+        g, a = self.gyro[i0:i1], self.accel[i0:i1]
+        return np.repeat(t, 2)[1:-1], np.repeat(g, 2, axis=0), np.repeat(a, 2, axis=0)
 
     def preintegrate(self, t0, t1, bias):
         if t0 < self.t[0] - 1e-9 or t1 > self.t[-1] + 1e-9:

@@ -27,6 +27,14 @@ prior, so it keeps its current value; at x_lin = x they equal GTSAM's Hessian to
 
 Origin: the smoother works in a world whose origin is the initial position
 estimate (:func:`.problem.anchored`) and adds it back on output.
+
+Static keyframes (:mod:`vins_graph.zupt`): a keyframe that passes the
+zero-velocity tests against the last moving keyframe (features) and against
+the previous keyframe's estimate and marginal covariance (IMU) gets a
+zero-motion factor to the previous keyframe (identity ``BetweenFactorPose3``,
+sigmas ``zupt_vibration_gyro * dt`` and ``zupt_velocity_sigma * dt``) and a zero
+body-velocity factor (sigma ``zupt_velocity_sigma``).  Both are invariant to a
+world yaw and translation, so they keep every mode's nullspace.
 """
 from __future__ import annotations
 
@@ -40,6 +48,9 @@ from gtsam.symbol_shorthand import B, V, X
 from factors.fej import fej_jacobian
 from factors.invariant_prior import pose_tangent_to_world
 from factors.smart_fej import smart_fej_system
+from factors.zero_velocity import body_velocity_factor, zero_motion_factor
+from factors.invariant_prior import world_error_to_gtsam
+from vins_graph import zupt
 from vins_graph.errors import DivergenceError
 
 from .modes import initial_information, make_mode, nullspace_gtsam
@@ -120,11 +131,16 @@ class FixedLagSmoother:
         self.window: list[int] = []
         self.times: dict[int, float] = {}
         self.imu_factors: dict[int, object] = {}   # k -> CombinedImuFactor (k, k+1)
+        self.motion_factors: dict[int, list] = {}  # k -> zero-motion factors whose oldest keyframe is k
+        zopts = self.opts.zupt
+        self.detector = zupt.Detector(zopts, calib) if zopts.zupt else None
+        self._static_ref = None           # {feature id: undistorted pixel} of the last moving keyframe
         self.prior: Prior | None = None
         self.truth = self._truth_values() if self.opts.ground_truth_linearization else None
         self.delta: dict = {}             # ground-truth linearization: the window's linear solution
         self.counters = dict(iterations=0, lm_rejections=0, clamped_steps=0, solver_failures=0, gtsam_exceptions=0,
-                             dropped_factors=0, keyframes_without_features=0, imu_gaps=self.imu.gaps)
+                             dropped_factors=0, keyframes_without_features=0, imu_gaps=self.imu.gaps,
+                             zero_motion_factors=0)
         self.timing = dict(build=[], optimize=[], marginalize=[])
         self.online, self.smoothed = [], {}
         self.history = [] if self.opts.keep_factors else None   # every factor that entered the window
@@ -134,10 +150,9 @@ class FixedLagSmoother:
 
     # ------------------------------------------------------------ helpers
     def _truth_values(self):
-        from ..initial import truth_at
         vals = gtsam.Values()
         for k, (t, _, _) in enumerate(self.schedule):
-            R, p, v, bg, ba = truth_at(self.ds.groundtruth, t)
+            R, p, v, bg, ba = self.ds.groundtruth.state(t)
             insert_state(vals, k, gtsam.Pose3(gtsam.Rot3(R), p), v, gtsam.imuBias.ConstantBias(ba, bg))
         return vals
 
@@ -145,7 +160,8 @@ class FixedLagSmoother:
         return [key for k in self.window for key in keyframe_keys(k)]
 
     def window_factors(self):
-        return [self.imu_factors[k] for k in self.window if k in self.imu_factors] + self.tracks.factors()
+        return ([self.imu_factors[k] for k in self.window if k in self.imu_factors]
+                + [f for k in self.window for f in self.motion_factors.get(k, ())] + self.tracks.factors())
 
     def _points(self):
         """(current, linearization) Values: the truth in the ground-truth mode, x_lin for frozen keys."""
@@ -170,11 +186,11 @@ class FixedLagSmoother:
         H, g = np.zeros((lay.dim, lay.dim)), np.zeros(lay.dim)
         cur, lin = self._points()
         frozen = lin is not cur
-        imu = [f for f in factors if isinstance(f, gtsam.CombinedImuFactor)]
-        smart = [f for f in factors if not isinstance(f, gtsam.CombinedImuFactor)]
+        smart = [f for f in factors if isinstance(f, gtsam.SmartProjectionPoseFactorCal3_S2)]
+        other = [f for f in factors if not isinstance(f, gtsam.SmartProjectionPoseFactorCal3_S2)]
         if frozen:
             # FEJ: Jacobians at x_lin, residuals at the estimate (factors.fej, factors.smart_fej)
-            for f in imu:
+            for f in other:
                 A, b = fej_jacobian(f, lin, cur)
                 i = lay.idx(list(f.keys()))
                 H[np.ix_(i, i)] += A.T @ A
@@ -184,7 +200,7 @@ class FixedLagSmoother:
                 H += Hs
                 g += gs
         else:
-            Hs, gs, gkeys = self._hessian(imu + smart, cur, lay)
+            Hs, gs, gkeys = self._hessian(other + smart, cur, lay)
             if gkeys:
                 i = lay.idx(gkeys)
                 H[np.ix_(i, i)] += Hs
@@ -368,6 +384,7 @@ class FixedLagSmoother:
         k = self.window[0]
         mkeys = keyframe_keys(k)
         absorbed = [self.imu_factors.pop(k)] if k in self.imu_factors else []
+        absorbed += self.motion_factors.pop(k, [])
         absorbed += self.tracks.absorb(k)
         keys = set(mkeys)
         for f in absorbed:
@@ -450,8 +467,12 @@ class FixedLagSmoother:
 
     def marginal(self, key):
         """Marginal covariance of ``key`` in GTSAM's tangent, from the last linearization (NaN if singular)."""
+        return self.joint_marginal([key])
+
+    def joint_marginal(self, keys):
+        """Joint marginal covariance of ``keys`` (in their order), from the last linearization."""
         lay = Layout(self.last_keys)       # the window of the last linearization
-        i = lay.idx([key])
+        i = lay.idx(keys)
         if self._cov_factor is None or self._cov_factor[0] is not self.last_H:
             try:
                 self._cov_factor = (self.last_H, scipy.linalg.cho_factor(self.last_H))
@@ -496,6 +517,8 @@ class FixedLagSmoother:
             self.imu_factors[kp] = f
             if self.history is not None:
                 self.history.append(("factor", f))
+            if self._static(kp, t, T, v, b, feature_ids, uv):
+                self._add_zero_motion(kp, k, t - self.times[kp])
         self.window.append(k)
         self.times[k] = t
         if len(feature_ids) == 0:
@@ -504,6 +527,44 @@ class FixedLagSmoother:
         self.tracks.end_tracks(k)
         if self.history is not None:
             self.history.append(("smart", changed))
+
+    def _static(self, kp, t, T, v, b, feature_ids, uv):
+        """Zero-velocity tests of the new keyframe (time t) against keyframe kp's estimate (T, v, b)."""
+        if self.detector is None or self.truth is not None:
+            return False
+        calib = self.ds.calibration
+        now = dict(zip(np.asarray(feature_ids).tolist(),
+                       calib.normalize(uv) * [calib.fx, calib.fy] if len(feature_ids) else []))
+        ref = self._static_ref
+        common = [fid for fid in now if ref is not None and fid in ref]
+        moving = not self.detector.features_static(np.array([ref[f] for f in common]).reshape(-1, 2),
+                                                   np.array([now[f] for f in common]).reshape(-1, 2))
+        if not moving:
+            tm, gyro, accel = self.imu.segment(self.times[kp], t)
+            dt, g_mean, a_mean = zupt.interval_means(tm, gyro, accel)
+            R = T.rotation().matrix()
+            g = np.asarray(calib.gravity, dtype=float)
+            r = zupt.residual(R, v, b.gyroscope(), b.accelerometer(), g_mean, a_mean, g)
+            H = zupt.jacobian_world(R, v, g) @ np.linalg.inv(world_error_to_gtsam(R))
+            P = self.joint_marginal(keyframe_keys(kp))
+            if not np.all(np.isfinite(P)):
+                # a window without information along the unobservable directions (the nullspace test):
+                # H annihilates them, so the pseudo-inverse's marginal serves
+                P = np.linalg.pinv(self.last_H)[np.ix_(*[Layout(self.last_keys).idx(keyframe_keys(kp))] * 2)]
+            moving = not self.detector.imu_static(r, H, P, zupt.noise_variances(calib, dt, self.detector.opts))
+        if moving:
+            self._static_ref = now
+        return not moving
+
+    def _add_zero_motion(self, kp, k, dt):
+        z = self.detector.opts
+        between = zero_motion_factor(X(kp), X(k), z.zupt_vibration_gyro * dt, z.zupt_velocity_sigma * dt)
+        self.motion_factors.setdefault(kp, []).append(between)
+        self.motion_factors.setdefault(k, []).append(body_velocity_factor(X(k), V(k), z.zupt_velocity_sigma))
+        self.counters["zero_motion_factors"] += 1
+        if self.history is not None:
+            self.history.append(("factor", between))
+            self.history.append(("factor", self.motion_factors[k][-1]))
 
     def _initial_prior(self, k):
         keys = keyframe_keys(k)

@@ -27,7 +27,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from .config import StudyConfig, pair_dir, run_dirname, save_study
-from .scenario import groundtruth_at, import_plugins, make_dataset, sim_config
+from .scenario import import_plugins, make_dataset, sim_config
 
 OK, FAILED = "ok", "failed"
 GROUNDTRUTH_FILE = "groundtruth.csv"
@@ -75,7 +75,7 @@ def run_pair(spec: dict, run: int, method: str) -> dict:
             info["traceback"] = traceback.format_exc(limit=8)
         wall = time.perf_counter() - start
         # the truth at the frame times, for the report's trajectory plots
-        write_groundtruth(tmp / GROUNDTRUTH_FILE, groundtruth_at(dataset.groundtruth, dataset.frame_times))
+        write_groundtruth(tmp / GROUNDTRUTH_FILE, dataset.groundtruth.at(dataset.frame_times))
         truth = (tmp / GROUNDTRUTH_FILE).read_bytes()
     files["metrics.json"] = _json_bytes({**head, "status": status, "reason": reason, **metrics})
     run_info = provenance(**head, status=status, reason=reason, study_seed=config.seed,

@@ -43,17 +43,3 @@ def import_plugins(modules):
             importlib.import_module(name)
         except ImportError as exc:
             raise ConfigError(f"--import {name}: {exc}") from None
-
-
-def groundtruth_at(gt, t):
-    """Ground-truth rows at times ``t`` (linear / slerp interpolation), as a GroundTruth."""
-    from scipy.spatial.transform import Rotation, Slerp
-
-    from ..io import GroundTruth
-    t = np.clip(np.asarray(t, dtype=float), gt.t[0], gt.t[-1])
-    q = Slerp(gt.t, Rotation.from_quat(gt.q_GI))(t).as_quat()
-    q = np.where(q[:, 3:4] < 0, -q, q)
-
-    def lerp(a):
-        return np.column_stack([np.interp(t, gt.t, a[:, i]) for i in range(a.shape[1])])
-    return GroundTruth(t, lerp(gt.p_GI), q, lerp(gt.v_GI), lerp(gt.bg), lerp(gt.ba))
