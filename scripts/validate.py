@@ -36,6 +36,10 @@ YAW10_METHODS = ("ekf:std,ekf:fej,ekf:fejt,ekf:fej2,ekf:oc,ekf:ri,ekf:ideal,smoo
 STEPS = [
     ("demo", "the main demo (make demo): smoother std/fej/fejt/invariant vs ekf std/fej/fejt/ri",
      ["--out", "{dir}", "--jobs", "{jobs}", "--quiet"]),
+    ("realistic_suite", "every EKF and smoother method on circle, sine3d, figure8, handheld, "
+     "euroc_V1_01_easy and udel_gore, 10 runs x 60 s from seed 1000: ATE, NEES and the checks of the "
+     "robustness and smoother-beats-the-filter issues",
+     ["--out", "{dir}", "--jobs", "{jobs}", "--quiet", "--runs", "10", "--duration", "60", "--seed", "1000"]),
     ("montecarlo", "every method, 20 runs of the 60 s circle at 1 px: ATE and NEES (issues 3 and 4)",
      ["--out", "{dir}", "--jobs", "{jobs}", "--quiet", "--runs", "20", "--duration", "60",
       "--methods", ALL_METHODS]),

@@ -219,6 +219,9 @@ def test_a_pair_that_kills_its_worker_is_recorded_and_the_study_goes_on(tmp_path
     (["--sim", "no_such_option=1"], "unknown simulator option(s) no_such_option"),
     (["--trajectory", "missing/path.txt"], "no such file"),
     (["--methods", "consistent"], "family:variant"),
+    (["--sim", "generated_depth=a,b"], "bad simulator option value"),
+    (["--sim", "generated_depth=5,1"], "generated_depth must be two depths"),
+    (["--sim", "static_start_s=-1"], "static_start_s must be >= 0"),
 ])
 def test_bad_montecarlo_arguments_are_one_line_and_exit_2(tmp_path, capsys, args, message):
     from vins_graph.cli import main

@@ -366,3 +366,61 @@ def test_calibration_undistorts_the_distorted_features(trajectory):
     plain = make_dataset(duration=1.0, trajectory=trajectory, pixel_noise=False)
     np.testing.assert_allclose(plain.calibration.normalize(plain.features.uv) * [c.fx, c.fy] + [c.cx, c.cy],
                                plain.features.uv, atol=1e-9)
+
+
+# ---------------------------------------------------------------- handheld and static starts
+
+def motion_statistics(ds):
+    gt, imu = ds.groundtruth, ds.imu
+    gyro = np.linalg.norm(imu.gyro - gt.bg, axis=1)
+    speed = np.linalg.norm(gt.v_GI, axis=1)
+    force = np.linalg.norm(imu.accel - gt.ba, axis=1)
+    return gyro, speed, force
+
+
+@pytest.mark.parametrize("seed", [0, 7, 23])
+def test_handheld_walks_with_head_like_rotations(seed):
+    """The issue's statistics: gyro |w| 99th percentile >= 2 rad/s, median speed >= 0.6 m/s,
+    accelerometer peaks >= 10 m/s^2, and indoor landmark depths."""
+    ds = simulate(SimConfig(trajectory="handheld", duration=60.0, seed=seed, max_features=20))
+    gyro, speed, force = motion_statistics(ds)
+    assert np.percentile(gyro, 99) >= 2.0, np.percentile(gyro, 99)
+    assert np.median(speed) >= 0.6 and speed.max() < 2.0, (np.median(speed), speed.max())
+    assert force.max() >= 10.0, force.max()
+    extent = np.ptp(ds.groundtruth.p_GI, axis=0)
+    assert extent[0] < 9.0 and extent[1] < 7.0 and extent[2] < 0.5, extent    # a room, not a corridor
+    R_GI, p_GI = pose_at_frames(ds)
+    frame = np.searchsorted(ds.camera_times, ds.features.t)
+    lm = dict(zip(ds.landmarks["id"].tolist(), np.asarray(ds.landmarks["p_G"])))
+    T_IC = ds.calibration.T_IC
+    p_C = [(R_GI[f] @ T_IC[:3, :3]).T @ (lm[i] - (p_GI[f] + R_GI[f] @ T_IC[:3, 3]))
+           for f, i in zip(frame[:2000], ds.features.feature_id[:2000].tolist())]
+    depth = np.array(p_C)[:, 2]
+    assert depth.min() >= 0.5 and np.percentile(depth, 95) <= 6.5, (depth.min(), np.percentile(depth, 95))
+
+
+def test_handheld_is_seeded_and_a_shorter_run_is_a_prefix():
+    a = simulate(SimConfig(trajectory="handheld", duration=20.0, seed=3, max_features=5))
+    b = simulate(SimConfig(trajectory="handheld", duration=10.0, seed=3, max_features=5))
+    c = simulate(SimConfig(trajectory="handheld", duration=10.0, seed=4, max_features=5))
+    n = len(b.groundtruth.t)
+    np.testing.assert_array_equal(a.groundtruth.p_GI[:n], b.groundtruth.p_GI)
+    assert np.abs(c.groundtruth.p_GI - b.groundtruth.p_GI).max() > 0.5
+
+
+def test_static_start_rests_then_starts_smoothly():
+    ds = simulate(SimConfig(trajectory="circle", duration=8.0, seed=1, static_start_s=3.0, max_features=10))
+    gt, imu = ds.groundtruth, ds.imu
+    rest = gt.t < 3.0
+    assert np.abs(gt.v_GI[rest]).max() == 0 and np.ptp(gt.p_GI[rest], axis=0).max() == 0
+    gyro = imu.gyro - gt.bg
+    assert np.abs(gyro[rest]).max() < 0.02                     # noise only
+    # velocity and acceleration continuous at the start of motion (no jump from one sample to the next)
+    a = np.diff(gt.v_GI, axis=0) / np.diff(gt.t)[:, None]
+    assert np.abs(np.diff(a, axis=0)).max() < 0.05
+    assert np.linalg.norm(gt.v_GI[-1]) == pytest.approx(0.6, abs=0.01)
+
+
+def test_bad_generated_depth_is_a_config_error():
+    with pytest.raises(ConfigError, match="generated_depth"):
+        simulate(SimConfig(duration=1.0, generated_depth=(5.0, 1.0)))

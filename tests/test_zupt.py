@@ -226,3 +226,53 @@ def test_real_data_static_frames_are_counted(tmp_path, method):
     assert main(["run", "--data", "euroc-v1-01-30s", "--method", method, "--out", str(out)]) == 0
     counters = json.loads((out / "run.json").read_text())["counters"]
     assert counters["static_frames"] == 0 and counters["zupt_rejected_disparity"] > 400, counters
+
+
+# ------------------------------------------------------------ divergence is never silent
+
+@pytest.fixture(scope="module")
+def mismatched():
+    """The IMU of one run with the images of another: no state can agree with both."""
+    a = simulate(SimConfig(trajectory="circle", duration=6.0, seed=2))
+    b = simulate(SimConfig(trajectory="handheld", duration=6.0, seed=3, max_features=100))
+    return a.replace(features=b.features)
+
+
+@pytest.mark.parametrize("method", ["ekf:ri", "ekf:fej", "smoother:invariant", "smoother:fejt"])
+def test_an_estimator_that_loses_the_images_stops_with_a_clear_message(mismatched, method):
+    from vins_graph.errors import DivergenceError
+    with pytest.raises(DivergenceError, match=r"lost the images at t=3\.\d+: .* \(the state no longer agrees"):
+        run_method(method, mismatched, RunConfig(init="truth"))
+    # a consistent run fails few tracks and never stops
+    ok = run_method(method, static_start(), RunConfig(init="truth"))
+    assert len(ok.estimate.t) == 80
+
+
+def test_a_wrong_initial_velocity_stops_the_filter_instead_of_drifting_silently():
+    import dataclasses
+
+    from vins_graph.errors import DivergenceError
+    ds = simulate(SimConfig(trajectory="circle", duration=8.0, seed=2))
+    init = resolve_initial(ds, RunConfig(init="truth"))
+    bad = dataclasses.replace(init, v_GI=init.v_GI + [1.0, 0.0, 0.0])       # 20 sigma off
+    with pytest.raises(DivergenceError, match="lost the images"):
+        run_method("ekf:ri", ds, RunConfig(initial=bad))
+
+
+def test_the_study_counts_a_lost_run_as_failed_and_says_why(tmp_path, monkeypatch):
+    from vins_graph.study import StudyConfig, load_results, run_study
+    from vins_graph.study import runner
+    real = runner.make_dataset
+
+    def swapped(config, seed):
+        ds = real(config, seed)
+        other = simulate(SimConfig(trajectory="handheld", duration=config.duration, seed=seed + 1))
+        return ds.replace(features=other.features) if seed == 1 else ds
+
+    monkeypatch.setattr(runner, "make_dataset", swapped)
+    config = StudyConfig(trajectory="circle", duration=5.0, runs=2, seed=0, methods=["ekf:ri"])
+    counts = run_study(config, tmp_path, jobs=0, quiet=True)
+    assert counts["failed"] == 1
+    res = load_results(tmp_path)
+    (failed,) = res.failed("ekf:ri")
+    assert failed.run == 1 and "lost the images" in failed.reason

@@ -15,7 +15,7 @@ def add_init_args(p):
 
 
 def parse_options(pairs):
-    """``["lag=10", "clones=11"]`` -> {"lag": 10, "clones": 11} (numbers parsed)."""
+    """``["lag=10", "clones=11", "depth=1,10"]`` -> {"lag": 10, "clones": 11, "depth": [1, 10]} (numbers parsed)."""
     out = {}
     for item in pairs or []:
         key, sep, value = item.partition("=")
@@ -26,6 +26,8 @@ def parse_options(pairs):
 
 
 def _value(s):
+    if "," in s:                      # a list of numbers, e.g. generated_depth=1,10
+        return [_value(part.strip()) for part in s.split(",")]
     for cast in (int, float):
         try:
             return cast(s)

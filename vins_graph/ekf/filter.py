@@ -24,6 +24,11 @@ Options (``RunConfig.options``)
     min_depth_m       / max_depth_m  depth limits of a triangulated point (0.1 / 200 m)
     pixel_noise_px    measurement sigma (default: the calibration's)
     triangulation_iterations  Gauss-Newton iterations (default 10)
+    update_iterations iterated-EKF relinearizations of each update (default 1: the plain EKF)
+    lost_s            stop with a DivergenceError when, over the last lost_s seconds, more than half
+                      of the tracks that reached triangulation (at least 50) failed it or the
+                      chi-square gate: the state no longer agrees with the images (default 3 s;
+                      0 disables).  A consistent filter fails about 5 % (the gate's probability)
     zupt, zupt_*      zero-velocity detection and update (:mod:`vins_graph.zupt`; on by default)
 
 Static frames (:mod:`vins_graph.zupt`): when a frame passes the zero-velocity
@@ -59,7 +64,7 @@ from .variants import Ends
 
 DEFAULTS = {"clones": 11, "max_imu_gap_s": 0.05, "chi2_gate": 0.95, "min_track": 2, "min_parallax_deg": 0.5,
             "min_depth_m": 0.1, "max_depth_m": 200.0, "pixel_noise_px": None, "triangulation_iterations": 10,
-            "update_iterations": 1}
+            "update_iterations": 1, "lost_s": 3.0}
 COUNTERS = ("features_updated", "skipped_short_track", "skipped_poor_parallax", "skipped_triangulation",
             "skipped_chi2", "observations_nan", "frames_without_features", "frames_before_start",
             "frames_after_imu", "imu_gaps", "updates", "compressed_updates", "zupt_updates")
@@ -78,7 +83,7 @@ def parse_options(options):
         opts["min_track"] = int(opts["min_track"])
         opts["triangulation_iterations"] = int(opts["triangulation_iterations"])
         opts["update_iterations"] = int(opts["update_iterations"])
-        for key in ("max_imu_gap_s", "chi2_gate", "min_parallax_deg", "min_depth_m", "max_depth_m"):
+        for key in ("max_imu_gap_s", "chi2_gate", "min_parallax_deg", "min_depth_m", "max_depth_m", "lost_s"):
             opts[key] = float(opts[key])
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"bad ekf option value ({exc})") from None
@@ -194,7 +199,7 @@ class MsckfFilter:
         align = (init.R_GI, init.p_GI) if init.source == "data" else None
         self.truth = Truth(dataset, init.t, align) if variant.needs_truth else None
         self.frames = _frames(dataset)
-        self.t = self.t_chain = float(init.t)
+        self.t = self.t_chain = self._t_start = float(init.t)
         self.R, self.p, self.v = init.R_GI.copy(), init.p_GI.copy(), init.v_GI.copy()
         self.bg, self.ba = init.bg.copy(), init.ba.copy()
         self.P = variant.initial_covariance(init, self.truth)
@@ -207,6 +212,7 @@ class MsckfFilter:
         self._chi2 = {}
         self.timings = {"propagate_s": 0.0, "update_s": 0.0, "per_update_s": []}
         self.zupt = zupt.Detector(self.opts["zupt"], self.calib, px) if self.opts["zupt"].zupt else None
+        self._health = []               # (t, tracks failed, tracks tested) of each update
 
     # ------------------------------------------------------------ propagation
 
@@ -279,7 +285,10 @@ class MsckfFilter:
         self.timings["per_update_s"].append(dt)
 
     def _update_tracks(self, tracks):
+        before = self.counters["skipped_triangulation"] + self.counters["skipped_chi2"]
         first = self._measurement(tracks, gate=True)
+        failed = self.counters["skipped_triangulation"] + self.counters["skipped_chi2"] - before
+        self._health.append((self.t, failed, failed + (len(first[2]) if first else 0)))
         if first is None:
             return
         H, res, kept = first
@@ -448,8 +457,19 @@ class MsckfFilter:
 
     def check(self):
         P = self.P
+        name = f"ekf:{self.variant.name}"
         if not (np.all(np.isfinite(P)) and np.all(np.isfinite(self.p)) and np.all(np.isfinite(self.v))):
-            raise DivergenceError(f"ekf:{self.variant.name} diverged at t={self.t:.6f}: non-finite state or covariance")
+            raise DivergenceError(f"{name} diverged at t={self.t:.6f}: non-finite state or covariance")
+        lost_s = self.opts["lost_s"]
+        if lost_s > 0 and self._health and self._health[-1][0] == self.t:
+            while self._health and self._health[0][0] < self.t - lost_s:
+                self._health.pop(0)
+            failed = sum(h[1] for h in self._health)
+            tested = sum(h[2] for h in self._health)
+            if tested >= 50 and failed > 0.5 * tested and self.t - self._t_start > lost_s:
+                raise DivergenceError(f"{name} lost the images at t={self.t:.3f}: {failed} of the {tested} tracks "
+                                      f"of the last {lost_s:g} s failed triangulation or the chi-square gate (the "
+                                      f"state no longer agrees with the features)")
         d = np.diag(P)
         try:
             if (d <= 0).any():

@@ -19,7 +19,7 @@ Every method is exact at the samples, so data whose times fall on samples
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 
 def interpolate_states(t_ref, t, p, q, v=None, linear=()):
@@ -46,7 +46,13 @@ def interpolate_states(t_ref, t, p, q, v=None, linear=()):
                + (h11 * h)[:, None] * v[k + 1])
     else:
         pos = lerp(p)
-    quat = Slerp(t_ref, Rotation.from_quat(q))(t).as_quat()
+    # slerp between the bracketing samples only (a query costs O(1), not a pass over every sample)
+    q = np.asarray(q, dtype=float)
+    R_k = Rotation.from_quat(q[k])
+    step = (R_k.inv() * Rotation.from_quat(q[k + 1])).as_rotvec()
+    quat = (R_k * Rotation.from_rotvec(step * s[:, None])).as_quat()
+    at_sample = s == 0
+    quat[at_sample] = q[k[at_sample]] / np.linalg.norm(q[k[at_sample]], axis=1, keepdims=True)
     quat = np.where(quat[:, 3:4] < 0, -quat, quat)
     vel = lerp(v) if v is not None else None
     return (pos, quat, vel, *[lerp(a) for a in linear])

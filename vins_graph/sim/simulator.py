@@ -82,6 +82,12 @@ class SimConfig:
         return T
 
     def check(self):
+        try:
+            self._check()
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"bad simulator option value ({exc})") from None
+
+    def _check(self):
         if self.duration is not None and not self.duration > 0:
             raise ConfigError(f"duration must be positive, got {self.duration}")
         if not (self.imu_rate_hz > 0 and self.camera_rate_hz > 0):

@@ -15,13 +15,13 @@ Built-ins (times from 0, world z up, body x forward unless stated):
     velocity and a 5 degree roll wobble.
 ``handheld``
     Seeded walking with a hand-held or head-worn camera, in a room of about
-    8 m x 6 m (see :func:`handheld_poses`): walking speed 0.6-1.3 m/s with a
+    8 m x 6 m (see :func:`handheld_poses`): walking speed 0.6-1.5 m/s with a
     step bounce, a vertical bob at the step frequency and a sway at the stride
-    frequency, and head-like glances (minimum-jerk yaw turns of 17-57 deg in
-    0.4-0.75 s, pitch nods).  Over 60 s (seeds 0-4): median speed 0.96-1.02 m/s,
-    gyro norm median 0.5-0.6 rad/s and 99th percentile 2.5-2.8 rad/s,
-    specific-force norm up to 13-14 m/s^2 (dynamic acceleration up to
-    4-5 m/s^2).  Generated landmarks at indoor depths (0.8-6 m) by default.
+    frequency, and head-like glances (minimum-jerk yaw turns of 17-69 deg in
+    0.35-0.67 s, pitch nods).  Over 60 s (seeds 0-4): median speed 0.84-1.01 m/s
+    (max 1.54), gyro norm median 0.57-0.65 rad/s, 99th percentile 3.0-3.5 rad/s
+    (max 4.5), specific-force norm up to 14-15 m/s^2 (dynamic acceleration up
+    to 5.7 m/s^2).  Generated landmarks at indoor depths (0.8-6 m) by default.
 
 A trajectory file holds ``timestamp tx ty tz qx qy qz qw`` per line (TUM
 order, ``T_GI`` of the body, space or comma separated, ``#`` lines skipped,
@@ -113,19 +113,20 @@ def handheld_poses(t, rng, dt=0.01):
 
     The motion is built on a 100 Hz grid from ``t = -1 s`` and interpolated at ``t``:
 
-    * walking speed: a slowly varying level in (0.6, 1.3) m/s (white noise
+    * walking speed: a slowly varying level in (0.6, 1.5) m/s (white noise
       low-passed at 2 s through a logistic squash) times ``1 + 0.12 sin``
       at the step frequency ``f`` (drawn in 1.7-2.1 Hz);
     * heading: a low-passed random turn rate (0.5 rad/s at 1.5 s), plus a
       steering term once the walker leaves the inner 60 % of an 8 m x 6 m
       ellipse;
-    * height ``1.4 m + 3 cm sin(2 pi f t)`` (the bob of each step) plus a slow
-      5 cm drift; a 2 cm sideways sway at the stride frequency ``f / 2``;
-    * head glances: after holds of 0.6-2.5 s, the yaw offset from the heading
-      moves by 0.3-1.0 rad (within +-1.2 rad) with a minimum-jerk profile
-      over 0.4-0.75 s, and the pitch to a new nod in (-20, 14) deg;
-    * pitch also bobs 1.5 deg with each step, roll sways 3 deg with each
-      stride plus a slow random 4 deg.
+    * height ``1.4 m + 3.5 cm sin(2 pi f t)`` (the bob of each step) plus a slow
+      3 cm drift; a 2 cm sideways sway at the stride frequency ``f / 2``;
+    * head glances: after holds of 0.4-2 s, the yaw offset from the heading
+      moves by 0.3-1.2 rad (within +-1.2 rad) with a minimum-jerk profile
+      over ``0.25 + 0.35 |step|`` s (larger glances last longer, as saccades
+      do), and the pitch to a new nod in (-20, 14) deg;
+    * pitch also bobs 2 deg with each step, roll sways 4 deg with each
+      stride plus a slow random 2 deg.
 
     Every random signal is causal (low-pass filters running forward), so a
     shorter duration gives a prefix of a longer one with the same seed.

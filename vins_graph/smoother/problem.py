@@ -83,6 +83,9 @@ class Options:
     refine_points       refine each smart factor's triangulation by Gauss-Newton (on), so
                         that its error is the reprojection error at the optimal point,
                         which its Schur-complement Hessian assumes
+    lost_s              smoother:*: stop with a DivergenceError when, over the last lost_s seconds,
+                        more than half of the window's non-degenerate smart factors triangulate as
+                        outliers or behind the camera (3 s; 0 disables)
     zupt, zupt_*        smoother:*: zero-velocity detection (:mod:`vins_graph.zupt`); a static
                         keyframe gets a zero-motion factor to the previous one and a zero
                         body-velocity factor (:mod:`factors.zero_velocity`)
@@ -105,6 +108,7 @@ class Options:
     refine_points: bool = True
     solver: str = "gn"
     max_step: float = 0.5
+    lost_s: float = 3.0
     zupt: ZuptOptions = field(default_factory=ZuptOptions)
     extra: dict = field(default_factory=dict)
 

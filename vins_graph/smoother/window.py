@@ -135,6 +135,7 @@ class FixedLagSmoother:
         zopts = self.opts.zupt
         self.detector = zupt.Detector(zopts, calib) if zopts.zupt else None
         self._static_ref = None           # {feature id: undistorted pixel} of the last moving keyframe
+        self._health = []                 # (t, smart factors failing, smart factors tested) per keyframe
         self.prior: Prior | None = None
         self.truth = self._truth_values() if self.opts.ground_truth_linearization else None
         self.delta: dict = {}             # ground-truth linearization: the window's linear solution
@@ -603,6 +604,30 @@ class FixedLagSmoother:
 
     def _check(self, k):
         T, v, _ = self.state(k)
+        t = self.times[k]
         if not (np.all(np.isfinite(T.translation())) and np.all(np.isfinite(v))) or np.linalg.norm(v) > 1e3:
-            raise DivergenceError(f"smoother diverged at keyframe {k} (t={self.times[k]:.3f} s): "
+            raise DivergenceError(f"smoother diverged at keyframe {k} (t={t:.3f} s): "
                                   f"|v| = {np.linalg.norm(v):.3g} m/s")
+        if self.opts.lost_s <= 0 or self.truth is not None:
+            return
+        if any(self.motion_factors.get(j) for j in self.window):
+            # at rest the views have no baseline, and triangulations behind the camera mean nothing
+            self._health.clear()
+            return
+        # smart factors of the window that triangulate (valid) or fail (outlier, behind the camera);
+        # degenerate ones (no parallax yet, or at rest) are neither
+        bad = tested = 0
+        for f in self.tracks.factors():
+            r = f.point()                 # the triangulation of the last linearization
+            failed = r.outlier() or r.behindCamera()
+            bad += failed
+            tested += failed or r.valid()
+        health = self._health
+        health.append((t, bad, tested))
+        while health and health[0][0] < t - self.opts.lost_s:
+            health.pop(0)
+        bad, tested = sum(h[1] for h in health), sum(h[2] for h in health)
+        if tested >= 20 * len(health) and bad > 0.5 * tested and t - self.times[0] > self.opts.lost_s:
+            raise DivergenceError(f"smoother:{self.mode.name} lost the images at t={t:.3f}: over the last "
+                                  f"{self.opts.lost_s:g} s, {bad} of {tested} smart-factor triangulations were "
+                                  f"outliers or behind the camera (the state no longer agrees with the features)")

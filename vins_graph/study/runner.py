@@ -160,7 +160,7 @@ def preflight(config: StudyConfig):
     import_plugins(config.imports)
     for method in config.methods:
         make_estimator(method)
-    sim_config(config, config.seed)
+    sim_config(config, config.seed).check()
     traj = config.trajectory
     if any(c in traj for c in "/\\.") and not Path(traj).is_file():
         raise ConfigError(f"--trajectory {traj}: no such file")
