@@ -81,3 +81,39 @@ def test_gtsam_preintegration_agrees_between_frames(trajectory):
         worst_p = max(worst_p, np.linalg.norm(pred.position() - gt.p_GI[b]))
         worst_r = max(worst_r, np.linalg.norm(gtsam.Rot3.Logmap(pred.attitude().between(rot(b)))))
     assert worst_p < 1e-4 and np.rad2deg(worst_r) < 1e-4, (worst_p, np.rad2deg(worst_r))
+
+
+def test_smoother_preintegration_follows_fast_rotation():
+    """The smoother's preintegration (midpoint rule) predicts the handheld truth between keyframes
+    (measured: 0.0008 deg at worst); holding each sample over its step, a zero-order hold, is off
+    by up to 0.10 deg per 0.1 s during a glance, a bias that made the smoother's orientation NEES
+    on handheld 5.9 (2.2 with the midpoint rule)."""
+    import gtsam
+
+    from vins_graph.smoother.problem import ImuStream, imu_params
+    ds = simulate(SimConfig(trajectory="handheld", duration=20.0, seed=4, imu_noise=False, pixel_noise=False,
+                            max_features=10))
+    gt, imu = ds.groundtruth, ds.imu
+    stream = ImuStream(imu, imu_params(ds.calibration), 0.5)
+    bias = gtsam.imuBias.ConstantBias(gt.ba[0], gt.bg[0])
+    frames = ds.camera_times
+    rate = np.linalg.norm(imu.gyro - gt.bg, axis=1)
+    worst_mid, worst_hold = 0.0, 0.0
+    for a, b in zip(frames[:-1], frames[1:]):
+        ia, ib = np.searchsorted(gt.t, [a, b])
+        if rate[ia:ib].max() < 2.5:
+            continue
+        start = gtsam.NavState(gtsam.Rot3(Rotation.from_quat(gt.q_GI[ia]).as_matrix()), gt.p_GI[ia], gt.v_GI[ia])
+        hold = gtsam.PreintegratedCombinedMeasurements(imu_params(ds.calibration), bias)
+        for k in range(ia, ib):
+            hold.integrateMeasurement(imu.accel[k], imu.gyro[k], gt.t[k + 1] - gt.t[k])
+        R_true = Rotation.from_quat(gt.q_GI[ib])
+        for pim, name in ((stream.preintegrate(a, b, bias), "mid"), (hold, "hold")):
+            R = Rotation.from_matrix(pim.predict(start, bias).pose().rotation().matrix())
+            err = np.degrees((R.inv() * R_true).magnitude())
+            if name == "mid":
+                worst_mid = max(worst_mid, err)
+            else:
+                worst_hold = max(worst_hold, err)
+    assert worst_hold > 0.1, worst_hold                    # the test sees fast rotation
+    assert worst_mid < 0.01 * worst_hold, (worst_mid, worst_hold)

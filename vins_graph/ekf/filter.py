@@ -218,7 +218,7 @@ class MsckfFilter:
 
     def propagate_to(self, t):
         t0 = time.perf_counter()
-        ts, gyro, accel = _imu_segment(self.imu, self.t, t)
+        ts, gyro, accel = self.imu.segment(self.t, t)
         R, p, v, Phi_w, Q_w = interval(self.R, self.p, self.v, self.bg, self.ba, ts, gyro, accel,
                                        self.gravity, self.noise)
         # the transition chain starts where the last propagation ended (a static frame does not move it)
@@ -507,7 +507,7 @@ class MsckfFilter:
         ref, now = self._static_reference(ids, uv)
         if not self.zupt.features_static(ref, now):
             return False
-        ts, gyro, accel = _imu_segment(self.imu, self.t, t)
+        ts, gyro, accel = self.imu.segment(self.t, t)
         T, g_mean, a_mean = zupt.interval_means(ts, gyro, accel)
         P = self.P.copy()
         P[BG, BG] += self.noise.sbg2 * T * np.eye(3)
@@ -619,28 +619,6 @@ def _checked_imu(imu, max_gap):
                                   f"(limit max_imu_gap_s={max_gap:g})", row=k + 3)
     # shorter gaps are bridged by the interval integration and only counted
     return imu, int((dt > 1.5 * np.median(dt)).sum())
-
-
-def _imu_segment(imu, ta, tb, eps=1e-9):
-    """IMU samples spanning [ta, tb]; the ends are interpolated when no sample falls on them."""
-    t = imu.t
-    i0 = np.searchsorted(t, ta + eps, side="right")
-    i1 = np.searchsorted(t, tb - eps, side="left")
-    inner = slice(i0, i1)
-
-    def at(x):
-        k = int(np.clip(np.searchsorted(t, x), 1, len(t) - 1))
-        if abs(t[k] - x) <= eps:
-            return imu.gyro[k], imu.accel[k]
-        if abs(t[k - 1] - x) <= eps:
-            return imu.gyro[k - 1], imu.accel[k - 1]
-        a = (x - t[k - 1]) / (t[k] - t[k - 1])
-        return (1 - a) * imu.gyro[k - 1] + a * imu.gyro[k], (1 - a) * imu.accel[k - 1] + a * imu.accel[k]
-
-    ga, aa = at(ta)
-    gb, ab = at(tb)
-    ts = np.concatenate([[ta], t[inner], [tb]])
-    return ts, np.vstack([ga, imu.gyro[inner], gb]), np.vstack([aa, imu.accel[inner], ab])
 
 
 def _frames(dataset):

@@ -141,6 +141,29 @@ class ImuData:
     gyro: np.ndarray    # (N, 3) rad/s, I frame
     accel: np.ndarray   # (N, 3) m/s^2 specific force, I frame
 
+    def segment(self, ta, tb, eps=1e-9):
+        """``(t, gyro, accel)`` spanning ``[ta, tb]``: the samples inside, and the ends interpolated
+        linearly where no sample falls on them.  Both estimators integrate between consecutive
+        rows with the midpoint of the two (second order in the step)."""
+        t = self.t
+        i0 = np.searchsorted(t, ta + eps, side="right")
+        i1 = np.searchsorted(t, tb - eps, side="left")
+
+        def at(x):
+            k = int(np.clip(np.searchsorted(t, x), 1, len(t) - 1))
+            if abs(t[k] - x) <= eps:
+                return self.gyro[k], self.accel[k]
+            if abs(t[k - 1] - x) <= eps:
+                return self.gyro[k - 1], self.accel[k - 1]
+            a = (x - t[k - 1]) / (t[k] - t[k - 1])
+            return ((1 - a) * self.gyro[k - 1] + a * self.gyro[k],
+                    (1 - a) * self.accel[k - 1] + a * self.accel[k])
+
+        ga, aa = at(ta)
+        gb, ab = at(tb)
+        ts = np.concatenate([[ta], t[i0:i1], [tb]])
+        return ts, np.vstack([ga, self.gyro[i0:i1], gb]), np.vstack([aa, self.accel[i0:i1], ab])
+
 
 @dataclass
 class Features:

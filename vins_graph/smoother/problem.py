@@ -158,10 +158,12 @@ def smart_params(opts: Options):
 
 
 class ImuStream:
-    """Preintegration between keyframe times; each sample is held until the next one."""
+    """Preintegration between keyframe times (midpoint rule)."""
 
     def __init__(self, imu, params, max_gap_s, source="imu.csv"):
+        from ..io import ImuData
         self.t, self.gyro, self.accel = np.asarray(imu.t), np.asarray(imu.gyro), np.asarray(imu.accel)
+        self.data = ImuData(self.t, self.gyro, self.accel)
         self.params, self.max_gap_s, self.source = params, max_gap_s, source
         if len(self.t) < 2:
             raise DatasetError(source, f"need at least 2 IMU samples, found {len(self.t)}")
@@ -174,29 +176,28 @@ class ImuStream:
                                        f"max_imu_gap_s={max_gap_s} s", row=worst + 2)
 
     def segment(self, t0, t1):
-        """(times, gyro, accel) of the held samples covering [t0, t1], as :meth:`preintegrate` uses them."""
-        i0 = max(int(np.searchsorted(self.t, t0, side="right")) - 1, 0)
-        i1 = max(int(np.searchsorted(self.t, t1, side="left")), i0 + 1)
-        t = np.clip(self.t[i0:i1 + 1], t0, t1)
-        t[0], t[-1] = t0, t1
-        # zero-order hold: sample i holds over [t_i, t_i+1); repeat it at the right end of its interval
-        g, a = self.gyro[i0:i1], self.accel[i0:i1]
-        return np.repeat(t, 2)[1:-1], np.repeat(g, 2, axis=0), np.repeat(a, 2, axis=0)
+        """(times, gyro, accel) covering [t0, t1], ends interpolated (:meth:`ImuData.segment`)."""
+        return self.data.segment(t0, t1)
 
     def preintegrate(self, t0, t1, bias):
+        """Preintegration over [t0, t1] with the midpoint rule, as the EKF propagates.
+
+        Each step between consecutive samples integrates the mean of its two samples.  Holding
+        the first one instead (a zero-order hold) lags the rotation by ``omega dt / 2`` per step:
+        on the handheld trajectory's glances that is up to 0.10 deg per 0.1 s keyframe interval
+        (0.0008 deg with the midpoint rule, ``tests/test_imu_integration.py``), a bias no noise
+        model covers; it made the smoother's orientation NEES 5.9 on handheld.
+        """
         if t0 < self.t[0] - 1e-9 or t1 > self.t[-1] + 1e-9:
             raise DatasetError(self.source, f"no IMU data covering keyframes {t0:.9f}..{t1:.9f} "
                                             f"(IMU spans {self.t[0]:.3f}..{self.t[-1]:.3f} s)")
         pim = gtsam.PreintegratedCombinedMeasurements(self.params, bias)
-        i = max(int(np.searchsorted(self.t, t0, side="right")) - 1, 0)
-        t = t0
-        while t < t1 - 1e-12:
-            t_next = min(self.t[i + 1], t1) if i + 1 < len(self.t) else t1
-            dt = t_next - t
+        ts, gyro, accel = self.segment(t0, t1)
+        g = 0.5 * (gyro[:-1] + gyro[1:])
+        a = 0.5 * (accel[:-1] + accel[1:])
+        for k, dt in enumerate(np.diff(ts)):
             if dt > 0:
-                pim.integrateMeasurement(self.accel[i], self.gyro[i], dt)
-            t = t_next
-            i += 1
+                pim.integrateMeasurement(a[k], g[k], dt)
         return pim
 
 
