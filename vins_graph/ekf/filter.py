@@ -64,7 +64,7 @@ from .variants import Ends
 
 DEFAULTS = {"clones": 11, "max_imu_gap_s": 0.05, "chi2_gate": 0.95, "min_track": 2, "min_parallax_deg": 0.5,
             "min_depth_m": 0.1, "max_depth_m": 200.0, "pixel_noise_px": None, "triangulation_iterations": 10,
-            "update_iterations": 1, "lost_s": 3.0}
+            "update_iterations": 1, "lost_s": 3.0, "jacobian_noise": False}
 COUNTERS = ("features_updated", "skipped_short_track", "skipped_poor_parallax", "skipped_triangulation",
             "skipped_chi2", "observations_nan", "frames_without_features", "frames_before_start",
             "frames_after_imu", "imu_gaps", "updates", "compressed_updates", "zupt_updates")
@@ -402,6 +402,19 @@ class MsckfFilter:
             Ho, ro = left_nullspace_project(Hx, Hf, rr)
             cols = (15 + 6 * obs_slot[oi])[:, :, None] + np.arange(6)[None, None, :]
             cols = cols.reshape(len(sel), 6 * m)
+            if o.get("jacobian_noise"):
+                P_sub = self.P[cols[:, :, None], cols[:, None, :]]
+                Sx = Hx @ P_sub @ np.transpose(Hx, (0, 2, 1))
+                HfT = np.transpose(Hf, (0, 2, 1))
+                A = np.linalg.solve(HfT @ Hf, HfT)
+                Sf = A @ (Sx + np.eye(2 * m)) @ np.transpose(A, (0, 2, 1))
+                d = p_f[sel] - p_GC[starts[sel]]
+                z2 = np.einsum("fi,fi->f", d, d)
+                eps2 = np.einsum("fi,fij,fj->f", d, Sf, d) / z2**2
+                Rr = np.eye(2 * m - 3) + eps2[:, None, None] * (Ho @ P_sub @ np.transpose(Ho, (0, 2, 1)))
+                L = np.linalg.cholesky(Rr)
+                Ho = np.linalg.solve(L, Ho)
+                ro = np.linalg.solve(L, ro[:, :, None])[:, :, 0]
             if gate:
                 P_sub = self.P[cols[:, :, None], cols[:, None, :]]
                 S = Ho @ P_sub @ np.transpose(Ho, (0, 2, 1)) + np.eye(2 * m - 3)
