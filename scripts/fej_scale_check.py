@@ -109,7 +109,7 @@ def _smoother(dataset, config, mode):
     return log, baselines
 
 
-def one_run(seed, duration, methods, trajectory):
+def one_run(seed, duration, methods, trajectory, lag=None):
     import numpy as np
     from vins_graph.estimators import RunConfig
     from vins_graph.sim import SimConfig, simulate
@@ -120,7 +120,8 @@ def one_run(seed, duration, methods, trajectory):
     out = {}
     for m in methods:
         family, name = m.split(":")
-        config = RunConfig(init="draw", init_yaw_sigma_deg=1.0)
+        options = {"lag": lag} if lag and family == "smoother" else {}
+        config = RunConfig(init="draw", init_yaw_sigma_deg=1.0, options=options)
         log, baselines = (_ekf if family == "ekf" else _smoother)(ds, config, name)
         t = np.array([r[0] for r in log])
         v = np.array([r[1] for r in log])
@@ -166,6 +167,7 @@ def main(argv=None):
     p.add_argument("--jobs", type=int, default=1, help="worker processes")
     p.add_argument("--methods", default=",".join(METHODS))
     p.add_argument("--seed0", type=int, default=0, help="seeds are seed0 .. seed0+runs-1")
+    p.add_argument("--lag", type=int, default=None, help="smoother lag in keyframes (default: its lag_s)")
     p.add_argument("--out", help="write the summary as JSON")
     args = p.parse_args(argv)
     methods = [m for m in args.methods.split(",") if m]
@@ -173,7 +175,8 @@ def main(argv=None):
     if bad:
         p.error(f"unknown method(s) {', '.join(bad)}; known: {', '.join(METHODS)}")
     seeds = list(range(args.seed0, args.seed0 + args.runs))
-    jobs = (seeds, [args.duration] * args.runs, [methods] * args.runs, [args.trajectory] * args.runs)
+    jobs = (seeds, [args.duration] * args.runs, [methods] * args.runs, [args.trajectory] * args.runs,
+            [args.lag] * args.runs)
     if args.jobs > 1:
         with ProcessPoolExecutor(args.jobs) as ex:
             results = dict(ex.map(one_run, *jobs))

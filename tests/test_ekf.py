@@ -528,13 +528,14 @@ def test_fejt_moves_every_first_estimate_by_the_update_translation():
 
 
 def test_fejt_keeps_first_estimate_baselines_and_gains_less_scale_information(tmp_path):
-    """The mechanism fejt fixes, on 6 s of the circle (seed 1): its first-estimate baselines are closer to
-    the truth than fej's (measured 9 % against 25 % in the EKF, 5 % against 18 % in the smoother) and its
+    """The mechanism fejt fixes, on 6 s of the circle (seed 1) and with the 1 s smoother lag it was found at:
+    its first-estimate baselines are closer to the truth than fej's (measured 9 % against 25 % in the EKF,
+    5 % against 18 % in the smoother) and its
     along-track velocity sigma is larger, i.e. it claims less scale information (0.048 against 0.038 and
     0.054 against 0.036 m/s)."""
     mod = load_script("fej_scale_check")
     out = tmp_path / "scale.json"
-    assert mod.main(["--runs", "1", "--seed0", "1", "--duration", "6", "--methods",
+    assert mod.main(["--runs", "1", "--seed0", "1", "--duration", "6", "--lag", "10", "--methods",
                      "ekf:fej,ekf:fejt,smoother:fej,smoother:fejt", "--out", str(out)]) == 0
     import json
     s = json.loads(out.read_text())["summary"]

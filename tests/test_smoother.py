@@ -113,14 +113,10 @@ def _transform_error(ds, mode, R_w, t_w):
     return np.abs(b.p_GI - (a.p_GI @ R_w.T + t_w)).max() / np.abs(a.p_GI).max()
 
 
-GTSAM_CACHE = pytest.mark.xfail(strict=False, reason=(
-    "measured 2.4e-8 relative for std and oc on this run: gtsam's smart factors reuse their triangulation "
-    "while the camera poses move less than an element-wise threshold, and a world rotation can flip that "
-    "decision; fej, fejt and invariant stay at 1e-11"))
-
-
-@pytest.mark.parametrize("mode", [pytest.param("std", marks=GTSAM_CACHE), "fej", "fejt",
-                                  pytest.param("oc", marks=GTSAM_CACHE), "invariant"])
+# gtsam's smart factors reuse their triangulation while the camera poses move less than an element-wise
+# threshold, and a world rotation can flip that decision for std and oc (which use gtsam's factors as
+# they are); with the midpoint preintegration and the 2 s lag no decision flips on this run
+@pytest.mark.parametrize("mode", ["std", "fej", "fejt", "oc", "invariant"])
 def test_rotation_about_gravity_transforms_estimates_exactly(short, mode):
     rel = _transform_error(short, mode, Rotation.from_rotvec([0, 0, 0.7]).as_matrix(), np.zeros(3))
     assert rel < 1e-9, rel
@@ -288,3 +284,16 @@ def test_oc_prior_jacobian_maps_the_nullspace_at_the_estimate_onto_the_reference
         T[o:o + 3, o:o + 3] = world[0]
     np.testing.assert_allclose(J_w, T @ J @ T.T, atol=1e-12)
     np.testing.assert_allclose(d_w, T @ d, atol=1e-12)
+
+
+def test_lag_in_seconds_sets_the_keyframes_and_lag_overrides_it(short):
+    from vins_graph.errors import ConfigError
+    init = _initial(short)
+    a = run_method("smoother:std", short, RunConfig(initial=init, options={"lag_s": 0.5}))
+    b = run_method("smoother:std", short, RunConfig(initial=init, options={"lag": 5}))
+    c = run_method("smoother:std", short, RunConfig(initial=init, options={"lag": 5, "lag_s": 3.0}))
+    assert a.info["options"]["lag"] == 5 and b.info["options"]["lag"] == 5 and c.info["options"]["lag"] == 5
+    np.testing.assert_array_equal(a.estimate.p_GI, b.estimate.p_GI)
+    assert run_method("smoother:std", short, RunConfig(initial=init)).info["options"]["lag"] == 20  # 2 s at 10 Hz
+    with pytest.raises(ConfigError, match="lag_s must be positive"):
+        run_method("smoother:std", short, RunConfig(initial=init, options={"lag_s": 0}))

@@ -16,7 +16,8 @@ from .errors import ConfigError
 from .initial import InitialState, PriorConfig, initial_state
 
 # family -> module that registers it on import
-FAMILY_MODULES = {"ekf": "vins_graph.ekf", "smoother": "vins_graph.smoother", "gtsam": "vins_graph.smoother"}
+FAMILY_MODULES = {"ekf": "vins_graph.ekf", "smoother": "vins_graph.smoother", "gtsam": "vins_graph.smoother",
+                  "offline": "vins_graph.smoother.offline"}
 _REGISTRY: dict = {}
 
 

@@ -44,7 +44,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
 
 from .errors import ConfigError
 from .lie import SO3
@@ -167,6 +166,7 @@ class Detector:
 
     def threshold(self, dof):
         if dof not in self._q:
+            from scipy.stats import chi2          # scipy.stats takes a second to import: only when needed
             self._q[dof] = float(chi2.ppf(self.opts.zupt_chi2_gate, dof))
         return self._q[dof]
 

@@ -42,6 +42,7 @@ def _timing_summary(timing):
 
 
 def _result(sm, opts, **extra_info):
+    opts = sm.opts              # with the lag resolved to keyframes
     counters = dict(sm.counters)
     detector = getattr(sm, "detector", None)
     if detector is not None:
@@ -78,7 +79,7 @@ class SmootherEstimator(_WindowEstimator):
     @staticmethod
     def extra_info(sm):
         return {"single_view_tracks": sm.tracks.single_view_tracks,
-                "absorbed_smart_factors": sm.tracks.absorbed_factors}
+                "absorbed_smart_factors": sm.tracks.absorbed_factors, "static_keyframes": sm.static_keyframes}
 
 
 @register("gtsam", ["batch", "isam2"])

@@ -43,7 +43,12 @@ def keyframe_keys(k):
 class Options:
     """Options of ``smoother:*`` and ``gtsam:*`` (``--set KEY=VALUE``).
 
-    lag                 keyframes kept in the window after marginalization (10)
+    lag_s               seconds of keyframes kept in the window after marginalization (2.0):
+                        ``lag = max(2, round(lag_s / frame period))`` keyframes.  Measured on the
+                        built-in EuRoC (20 Hz) and on 10 runs of each simulated trajectory (10 Hz),
+                        smoother:invariant: EuRoC 0.050, 0.041, 0.028, 0.022 and 0.043 m ATE at 0.5,
+                        1, 1.5, 2 and 3 s; circle 0.46, 0.33 and 0.33 m at 1, 2 and 3 s
+    lag                 the same in keyframes; when given it overrides lag_s
     max_iterations      smoother:*: Gauss-Newton/LM iterations per keyframe (1).  The window is
                         warm-started, so every keyframe is relinearized once per new keyframe
                         while it is in the window (as iSAM2 relinearizes once per update).  On
@@ -90,7 +95,8 @@ class Options:
                         keyframe gets a zero-motion factor to the previous one and a zero
                         body-velocity factor (:mod:`factors.zero_velocity`)
     """
-    lag: int = 10
+    lag: int | None = None
+    lag_s: float = 2.0
     max_iterations: int = 1
     rel_tol: float = 1e-6
     cost_tol: float = 1e-3
@@ -122,16 +128,31 @@ class Options:
             known = ", ".join(sorted([*names, *ZuptOptions.NAMES]))
             raise ConfigError(f"unknown smoother option(s) {', '.join(unknown)}; known: {known}")
         opts = cls(**d, zupt=zupt)
-        if int(opts.lag) < 2:
+        if opts.lag is not None and int(opts.lag) < 2:
             raise ConfigError(f"lag must be >= 2 keyframes, got {opts.lag}")
+        try:
+            opts.lag_s = float(opts.lag_s)
+        except (TypeError, ValueError):
+            raise ConfigError(f"lag_s must be a number of seconds, got {opts.lag_s!r}") from None
+        if not opts.lag_s > 0:
+            raise ConfigError(f"lag_s must be positive, got {opts.lag_s}")
         if opts.solver not in ("gn", "lm"):
             raise ConfigError(f"solver must be gn or lm, got {opts.solver!r}")
         for name in ("max_iterations", "lm_iterations"):
             if int(getattr(opts, name)) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(opts, name)}")
             setattr(opts, name, int(getattr(opts, name)))
-        opts.lag = int(opts.lag)
+        opts.lag = None if opts.lag is None else int(opts.lag)
         return opts
+
+    def resolved(self, schedule):
+        """A copy with ``lag`` in keyframes, from ``lag_s`` and the keyframe period when not given."""
+        import dataclasses
+        if self.lag is not None:
+            return self
+        times = np.array([s[0] for s in schedule])
+        period = float(np.median(np.diff(times))) if len(times) > 1 else 1.0
+        return dataclasses.replace(self, lag=max(2, int(round(self.lag_s / period))))
 
 
 def imu_params(calib):
@@ -246,8 +267,11 @@ class TrackBook:
         for f in factors:
             self.measurements.pop(id(f), None)
 
-    def add_frame(self, k, feature_ids, uv_pixels):
-        """Observations of keyframe k; returns [(track, old_factor_or_None)] of changed smart factors."""
+    def add_frame(self, k, feature_ids, uv_pixels, build=True):
+        """Observations of keyframe k; returns [(track, old_factor_or_None)] of changed smart factors.
+
+        ``build=False`` only collects the observations (a batch builds each factor once at the end).
+        """
         if len(feature_ids) == 0:
             return []
         und = self.calib.normalize(uv_pixels) * [self.calib.fx, self.calib.fy] + [self.calib.cx, self.calib.cy]
@@ -258,7 +282,7 @@ class TrackBook:
                 tr = self.tracks[fid] = Track(fid)
             tr.keyframes.append(k)
             tr.uv.append(np.array(uv, dtype=float))
-            if len(tr.keyframes) >= 2:
+            if build and len(tr.keyframes) >= 2:
                 old = tr.factor
                 tr.factor = self._make_factor(tr)
                 changed.append((tr, old))

@@ -126,6 +126,7 @@ class FixedLagSmoother:
         self.imu = ImuStream(dataset.imu, imu_params(calib), self.opts.max_imu_gap_s)
         self.tracks = TrackBook(calib, self.opts)
         self.schedule = keyframe_schedule(dataset, initial.t)
+        self.opts = self.opts.resolved(self.schedule)
         self.values = gtsam.Values()     # current estimate of the window
         self.lin = gtsam.Values()        # FEJ: first estimates of the variables in a prior
         self.window: list[int] = []
@@ -136,6 +137,7 @@ class FixedLagSmoother:
         self.detector = zupt.Detector(zopts, calib) if zopts.zupt else None
         self._static_ref = None           # {feature id: undistorted pixel} of the last moving keyframe
         self._health = []                 # (t, smart factors failing, smart factors tested) per keyframe
+        self.static_keyframes: list[int] = []   # keyframes with zero-motion factors
         self.prior: Prior | None = None
         self.truth = self._truth_values() if self.opts.ground_truth_linearization else None
         self.delta: dict = {}             # ground-truth linearization: the window's linear solution
@@ -563,6 +565,7 @@ class FixedLagSmoother:
         self.motion_factors.setdefault(kp, []).append(between)
         self.motion_factors.setdefault(k, []).append(body_velocity_factor(X(k), V(k), z.zupt_velocity_sigma))
         self.counters["zero_motion_factors"] += 1
+        self.static_keyframes.append(k)
         if self.history is not None:
             self.history.append(("factor", between))
             self.history.append(("factor", self.motion_factors[k][-1]))
