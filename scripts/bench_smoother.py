@@ -1,14 +1,15 @@
 """Speed of the smoothers on one factor stream (issue 4, must-show 6).
 
 Runs ``smoother:*`` and the GTSAM baselines one after the other in this
-process on the same data, the simulated circle (default; lag 10, ~100
-features per frame) or, with ``--data euroc``, EuRoC V1_01_easy, and
+process on the same data, the simulated circle (default; ~100 features per
+frame) or, with ``--data euroc``, EuRoC V1_01_easy, at the estimators'
+default lag (``--lag N`` keyframes to change it), and
 prints the real-time factor, the mean wall time per keyframe (build /
 optimize / marginalize) and the ratios against gtsam:batch and gtsam:isam2.
 ``--profile METHOD`` adds a cProfile summary of that method's run.
 
     python scripts/bench_smoother.py --duration 60
-    python scripts/bench_smoother.py --data euroc --lag 30
+    python scripts/bench_smoother.py --data euroc
 """
 import argparse
 import cProfile
@@ -30,7 +31,7 @@ def main(argv=None):
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=60.0)
-    ap.add_argument("--lag", type=int, default=10)
+    ap.add_argument("--lag", type=int, default=None, help="lag in keyframes (default: the estimators' lag_s)")
     ap.add_argument("--methods", default="smoother:std,smoother:fej,smoother:fejt,smoother:oc,smoother:invariant,gtsam:batch,gtsam:isam2")
     ap.add_argument("--profile", default=None, help="method to profile")
     ap.add_argument("--data", choices=("circle", "euroc"), default="circle",
@@ -51,7 +52,10 @@ def main(argv=None):
     for m in args.methods.split(","):
         # on EuRoC the table's settings (gtsam:isam2 only runs there with gtsam marginalizing the smart
         # factors itself; with the views dropped it stops at keyframe 95)
-        options = euroc_options(m, args.lag) if args.data == "euroc" else {"lag": args.lag}
+        if args.data == "euroc":
+            options = euroc_options(m, args.lag)
+        else:
+            options = {"lag": args.lag} if args.lag else {}
         cfg = RunConfig(initial=init, options=options)
         prof = cProfile.Profile() if m == args.profile else None
         start = time.perf_counter()

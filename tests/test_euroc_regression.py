@@ -63,7 +63,7 @@ def test_run_and_evaluate_commands_on_the_builtin_dataset(tmp_path, capsys):
 def test_heading_invariance_of_smoother_invariant_on_real_data():
     """Issue 6, must-show 3: yaw sigma 0.1 vs 30 deg gives the same estimate (within 1 mm).
 
-    The first 15 s at the default lag (10 keyframes): this window covers the start of
+    The first 15 s at the defaults (lag 2 s, a keyframe every 0.1 s): this window covers the start of
     motion, where a two-view track with almost no parallax once made the estimate jump
     by 2.2 mm (the default rank tolerance now treats such tracks as degenerate).
     Measured: 0.004 mm over the full 30 s (rank tolerance 2 px, outlier threshold 5 px).
@@ -78,7 +78,7 @@ def test_heading_invariance_of_smoother_invariant_on_real_data():
     initial = static_initialization(ds, yaw_sigma_deg=1.0)
     _, a = script.evaluate_run(ds, initial, "smoother:invariant", {}, yaw_sigma_deg=0.1)
     _, b = script.evaluate_run(ds, initial, "smoother:invariant", {}, yaw_sigma_deg=30.0)
-    assert a is not None and b is not None and len(a.t) == len(b.t) > 150
+    assert a is not None and b is not None and len(a.t) == len(b.t) > 90
     assert np.max(np.linalg.norm(a.p_GI - b.p_GI, axis=1)) < 1e-3
 
 

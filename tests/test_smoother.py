@@ -1,6 +1,6 @@
 """The fixed-lag smoother: exact marginalization, nullspace, invariance, bad input."""
 import gtsam
-from gtsam.symbol_shorthand import X
+from gtsam.symbol_shorthand import B, V, X
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -297,3 +297,58 @@ def test_lag_in_seconds_sets_the_keyframes_and_lag_overrides_it(short):
     assert run_method("smoother:std", short, RunConfig(initial=init)).info["options"]["lag"] == 20  # 2 s at 10 Hz
     with pytest.raises(ConfigError, match="lag_s must be positive"):
         run_method("smoother:std", short, RunConfig(initial=init, options={"lag_s": 0}))
+
+
+def test_invariant_local_matches_the_per_keyframe_definitions():
+    """The vectorized prior map against factors.invariant_prior's error and M(X), keyframe by keyframe."""
+    from factors.invariant_prior import invariant_error, invariant_jacobian
+    from vins_graph.lie import SO3
+    from vins_graph.smoother.modes import InvariantMode
+    rng = np.random.default_rng(5)
+    keys = [X(3), V(3), B(3), X(4), X(5), V(5)]
+    ref, cur = gtsam.Values(), gtsam.Values()
+    for vals, s in ((ref, 0.0), (cur, 0.05)):
+        for k in (3, 4, 5):
+            R = SO3.exp(rng.normal(size=3) * (1 if s == 0 else s))
+            vals.insert(X(k), gtsam.Pose3(gtsam.Rot3(R), rng.normal(size=3)))
+        for k in (3, 5):
+            vals.insert(V(k), rng.normal(size=3))
+        vals.insert(B(3), gtsam.imuBias.ConstantBias(rng.normal(size=3), rng.normal(size=3)))
+    d, J = InvariantMode().local(keys, ref, cur)
+    o = 0
+    for k in (3, 4, 5):
+        T, T0 = cur.atPose3(X(k)), ref.atPose3(X(k))
+        has_v = cur.exists(V(k))
+        v, v0 = (cur.atVector(V(k)), ref.atVector(V(k))) if has_v else (np.zeros(3), np.zeros(3))
+        xi = invariant_error(T.rotation().matrix(), T.translation(), v, T0.rotation().matrix(), T0.translation(), v0)
+        M = invariant_jacobian(T.rotation().matrix(), T.translation(), v)
+        np.testing.assert_allclose(d[o:o + 6], xi[0:6], atol=1e-12)
+        np.testing.assert_allclose(J[o:o + 6, o:o + 6], M[0:6, 0:6], atol=1e-12)
+        if has_v:
+            np.testing.assert_allclose(d[o + 6:o + 9], xi[6:9], atol=1e-12)
+            np.testing.assert_allclose(J[o + 6:o + 9, o:o + 6], M[6:9, 0:6], atol=1e-12)
+            np.testing.assert_allclose(J[o + 6:o + 9, o + 6:o + 9], np.eye(3), atol=1e-12)
+        o += 9 if has_v else 6
+        if k == 3:
+            b, b0 = cur.atConstantBias(B(3)).vector(), ref.atConstantBias(B(3)).vector()
+            np.testing.assert_allclose(d[o:o + 6], b - b0, atol=1e-12)
+            np.testing.assert_array_equal(J[o:o + 6, o:o + 6], np.eye(6))
+            o += 6
+    assert o == len(d)
+
+
+@pytest.mark.parametrize("mode", ["invariant", "oc"])
+def test_prior_jacobian_inverse(mode):
+    from vins_graph.smoother.modes import make_mode
+    rng = np.random.default_rng(6)
+    keys = [X(3), V(3), B(3), X(4), X(5), V(5)]
+    ref, cur = gtsam.Values(), gtsam.Values()
+    for vals in (ref, cur):
+        for k in (3, 4, 5):
+            vals.insert(X(k), gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3)))
+        for k in (3, 5):
+            vals.insert(V(k), rng.normal(size=3))
+        vals.insert(B(3), gtsam.imuBias.ConstantBias(rng.normal(size=3), rng.normal(size=3)))
+    m = make_mode(mode)
+    _, J = m.local(keys, ref, cur)
+    np.testing.assert_allclose(m.inverse(keys, J) @ J, np.eye(len(J)), atol=1e-10)

@@ -225,7 +225,9 @@ def test_real_data_static_frames_are_counted(tmp_path, method):
     out = tmp_path / "run"
     assert main(["run", "--data", "euroc-v1-01-30s", "--method", method, "--out", str(out)]) == 0
     counters = json.loads((out / "run.json").read_text())["counters"]
-    assert counters["static_frames"] == 0 and counters["zupt_rejected_disparity"] > 400, counters
+    # every frame is tested (the smoother's keyframes come every 0.1 s, half of EuRoC's 20 Hz frames)
+    tested = counters["zupt_rejected_disparity"] + counters["zupt_rejected_imu"]
+    assert counters["static_frames"] == 0 and tested > (200 if method.startswith("smoother") else 400), counters
 
 
 # ------------------------------------------------------------ divergence is never silent

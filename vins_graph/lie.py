@@ -82,6 +82,17 @@ class SO3:
         return np.eye(3) - 0.5 * W + D * (W @ W)
 
     @staticmethod
+    def Jl_inv_batch(w):
+        """Jl^-1 of every row of an (n, 3) array: (n, 3, 3)."""
+        w = np.asarray(w, dtype=float)
+        theta = np.linalg.norm(w, axis=1)
+        small = theta < 1e-5
+        ts = np.where(small, 1.0, theta)
+        D = np.where(small, 1 / 12 + theta**2 / 720, 1 / ts**2 - (1 + np.cos(ts)) / (2 * ts * np.sin(ts)))
+        W = SO3.hat_batch(w)
+        return np.eye(3) - 0.5 * W + D[:, None, None] * (W @ W)
+
+    @staticmethod
     def Jr_inv(w):
         return SO3.Jl_inv(-np.asarray(w, dtype=float))
 

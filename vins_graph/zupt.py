@@ -44,6 +44,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.special import chdtri
 
 from .errors import ConfigError
 from .lie import SO3
@@ -166,8 +167,8 @@ class Detector:
 
     def threshold(self, dof):
         if dof not in self._q:
-            from scipy.stats import chi2          # scipy.stats takes a second to import: only when needed
-            self._q[dof] = float(chi2.ppf(self.opts.zupt_chi2_gate, dof))
+            # chi2.ppf(p, dof) by scipy.special (scipy.stats takes most of a second to import)
+            self._q[dof] = float(chdtri(dof, 1.0 - self.opts.zupt_chi2_gate))
         return self._q[dof]
 
     def features_static(self, uv_ref, uv_cur):

@@ -51,7 +51,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtri   # chi2.ppf(p, k) = chdtri(k, 1 - p); scipy.stats is slow to import
 
 from ..errors import ConfigError, DatasetError, DivergenceError
 from ..estimators import RunResult, resolve_initial
@@ -268,7 +268,7 @@ class MsckfFilter:
     def _threshold(self, dof):
         if dof not in self._chi2:
             gate = self.opts["chi2_gate"]
-            self._chi2[dof] = np.inf if gate >= 1.0 else float(chi2.ppf(gate, dof))
+            self._chi2[dof] = np.inf if gate >= 1.0 else float(chdtri(dof, 1.0 - gate))
         return self._chi2[dof]
 
     def update(self, feature_ids):

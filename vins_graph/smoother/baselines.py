@@ -74,7 +74,7 @@ class GtsamFixedLag:
         calib = dataset.calibration
         self.imu = ImuStream(dataset.imu, imu_params(calib), opts.max_imu_gap_s)
         self.tracks = TrackBook(calib, opts)
-        self.schedule = keyframe_schedule(dataset, initial.t)
+        self.schedule = keyframe_schedule(dataset, initial.t, self.opts.keyframe_period_s)
         self.opts = opts = opts.resolved(self.schedule)
         times = np.array([s[0] for s in self.schedule])
         period = float(np.median(np.diff(times))) if len(times) > 1 else 1.0

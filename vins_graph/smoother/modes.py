@@ -38,8 +38,9 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
+from scipy.spatial.transform import Rotation
 
-from factors.invariant_prior import (invariant_error, invariant_jacobian, world_error_to_gtsam,
+from factors.invariant_prior import (world_error_to_gtsam,
                                      world_error_to_invariant)
 from vins_graph.conventions import UP_G
 from vins_graph.lie import SO3
@@ -91,6 +92,10 @@ class PriorMode:
         """(d, J): the prior coordinates of cur against ref and dd/d(tangent at cur)."""
         d = np.concatenate([gtsam_local(k, ref, cur) for k in keys])
         return d, np.eye(len(d))
+
+    def inverse(self, keys, J):
+        """J^-1 of :meth:`local`'s Jacobian."""
+        return np.linalg.inv(J)
 
     def first_estimate_shift(self, free, before, after):
         """World translation for every frozen pose after a step from ``before`` to ``after`` (None: none).
@@ -174,49 +179,95 @@ class OcMode(PriorMode):
 
 
 class InvariantMode(PriorMode):
-    """Right-invariant keyframe error; a keyframe's V only ever appears in a prior with its X."""
+    """Right-invariant keyframe error; a keyframe's V only ever appears in a prior with its X.
+
+    :meth:`local` is vectorized over the prior's keyframes; J is block diagonal (a 9 x 9 block
+    per keyframe's X and V, the identity on the biases).
+    """
     name = "invariant"
     identity_jacobian = False
 
-    def local(self, keys, ref, cur):
-        d_parts, J_parts = [], []
-        present = set(keys)
-        per_keyframe = {}
-        for key in keys:
-            kind, k = _kind(key)
-            if kind == "b":
-                d_parts.append(gtsam_local(key, ref, cur))
-                J_parts.append((key, np.eye(6), {key: slice(0, 6)}))
-                continue
-            xk = gtsam.symbol("x", k)
-            vk = gtsam.symbol("v", k)
-            if xk not in present:
+    def __init__(self):
+        self._layouts = {}
+
+    def _layout(self, keys):
+        """Index arrays of a prior's key list (cached: a prior keeps its keys)."""
+        key_t = tuple(keys)
+        if key_t not in self._layouts:
+            if len(self._layouts) > 64:
+                self._layouts.clear()
+            offsets, o = [], 0
+            for key in keys:
+                offsets.append(o)
+                o += key_dim(key)
+            kinds = [_kind(key) for key in keys]
+            pose = {k: off for (kind, k), off in zip(kinds, offsets) if kind == "x"}
+            vel = {k: off for (kind, k), off in zip(kinds, offsets) if kind == "v"}
+            if set(vel) - set(pose):
                 raise ValueError("invariant prior on a velocity without its pose")
-            if k not in per_keyframe:            # X and V of one keyframe share xi and M
-                T, T_ref = cur.atPose3(xk), ref.atPose3(xk)
-                R, p = T.rotation().matrix(), T.translation()
-                R_ref, p_ref = T_ref.rotation().matrix(), T_ref.translation()
-                v = cur.atVector(vk) if cur.exists(vk) else np.zeros(3)
-                v_ref = ref.atVector(vk) if ref.exists(vk) else np.zeros(3)
-                per_keyframe[k] = (invariant_error(R, p, v, R_ref, p_ref, v_ref), invariant_jacobian(R, p, v))
-            xi, M = per_keyframe[k]
-            if kind == "x":
-                d_parts.append(xi[0:6])
-                J_parts.append((key, M[0:6, 0:6], {xk: slice(0, 6)}))
-            else:
-                d_parts.append(xi[6:9])
-                J_parts.append((key, M[6:9], {xk: slice(0, 6), vk: slice(6, 9)}))
-        offsets, o = {}, 0
-        for key in keys:
-            offsets[key] = o
-            o += key_dim(key)
-        J = np.zeros((o, o))
-        for key, block, cols in J_parts:
-            r = offsets[key]
-            for ckey, sl in cols.items():
-                c = offsets[ckey]
-                J[r:r + block.shape[0], c:c + sl.stop - sl.start] = block[:, sl]
-        return np.concatenate(d_parts), J
+            frames = sorted(pose, key=lambda k: pose[k])
+            bias = [off for (kind, _), off in zip(kinds, offsets) if kind == "b"]
+            self._layouts[key_t] = (o, frames, np.array([pose[k] for k in frames], dtype=int),
+                                    np.array([vel.get(k, -1) for k in frames], dtype=int),
+                                    [keys[i] for i, (kind, _) in enumerate(kinds) if kind == "b"],
+                                    np.array(bias, dtype=int))
+        return self._layouts[key_t]
+
+    def local(self, keys, ref, cur):
+        dim, frames, xo, vo, bkeys, bo = self._layout(keys)
+        d, J = np.zeros(dim), np.zeros((dim, dim))
+        if frames:
+            xs = [gtsam.symbol("x", k) for k in frames]
+            vs = [gtsam.symbol("v", k) for k in frames]
+            T = [cur.atPose3(x) for x in xs]
+            T0 = [ref.atPose3(x) for x in xs]
+            R = np.array([t.rotation().matrix() for t in T])
+            p = np.array([t.translation() for t in T])
+            R0 = np.array([t.rotation().matrix() for t in T0])
+            p0 = np.array([t.translation() for t in T0])
+            has_v = vo >= 0
+            v = np.array([cur.atVector(vk) if h else np.zeros(3) for vk, h in zip(vs, has_v)])
+            v0 = np.array([ref.atVector(vk) if h else np.zeros(3) for vk, h in zip(vs, has_v)])
+            R_E = R @ np.transpose(R0, (0, 2, 1))
+            phi = Rotation.from_matrix(R_E).as_rotvec()
+            Ji = SO3.Jl_inv_batch(phi)
+            xi_p = np.einsum("nij,nj->ni", Ji, p - np.einsum("nij,nj->ni", R_E, p0))
+            xi_v = np.einsum("nij,nj->ni", Ji, v - np.einsum("nij,nj->ni", R_E, v0))
+            r3 = np.arange(3)
+            d[xo[:, None] + r3] = phi
+            d[xo[:, None] + 3 + r3] = xi_p
+            # M(X): rows (xi_theta, xi_p) on (omega, rho); rows xi_v on (omega, dv)
+            rows, cols = xo[:, None, None] + r3[:, None], xo[:, None, None] + r3[None, :]
+            J[rows, cols] = R
+            J[rows + 3, cols] = SO3.hat_batch(p) @ R
+            J[rows + 3, cols + 3] = R
+            if has_v.any():
+                w = np.flatnonzero(has_v)
+                vr = vo[w][:, None, None] + r3[:, None]
+                d[vo[w][:, None] + r3] = xi_v[w]
+                J[vr, xo[w][:, None, None] + r3[None, :]] = SO3.hat_batch(v[w]) @ R[w]
+                J[vr, vo[w][:, None, None] + r3[None, :]] = np.eye(3)
+        for key, off in zip(bkeys, bo):
+            d[off:off + 6] = gtsam_local(key, ref, cur)
+            J[off:off + 6, off:off + 6] = np.eye(6)
+        return d, J
+
+    def inverse(self, keys, J):
+        """Block by block: one (X, V) block per keyframe, the identity on the biases."""
+        dim, frames, xo, vo, _, bo = self._layout(keys)
+        Ji = np.zeros_like(J)
+        for size in (6, 9):
+            sel = np.flatnonzero((vo >= 0) == (size == 9))
+            if not len(sel):
+                continue
+            idx = xo[sel][:, None] + np.arange(size)          # X then V, adjacent in the key order
+            if size == 9 and not np.all(vo[sel] == xo[sel] + 6):
+                return np.linalg.inv(J)
+            blocks = J[idx[:, :, None], idx[:, None, :]]
+            Ji[idx[:, :, None], idx[:, None, :]] = np.linalg.inv(blocks)
+        for off in bo:
+            Ji[off:off + 6, off:off + 6] = np.eye(6)
+        return Ji
 
     def initial_transform(self, R0, p0, v0):
         return world_error_to_invariant(p0, v0)

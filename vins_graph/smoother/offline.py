@@ -74,7 +74,7 @@ class OfflineBatch:
 def build_graph(dataset, initial, opts, start, landmarks="smart"):
     """The full factor graph and the start values, in the smoother's anchored world."""
     ds, init, origin = anchored(dataset, initial)
-    schedule = keyframe_schedule(ds, init.t)
+    schedule = keyframe_schedule(ds, init.t, opts.keyframe_period_s)
     times = np.array([s[0] for s in schedule])
     est = start.extra.get("estimate_smoothed", start.estimate)
     index = {round(float(t), 6): i for i, t in enumerate(est.t)}
@@ -159,7 +159,8 @@ def optimize(graph, values, iterations, rel_tol, progress=False):
     if progress:
         try:
             from tqdm import tqdm
-            bar = tqdm(total=iterations, desc="offline:batch", unit="it", file=sys.stderr, leave=False)
+            bar = tqdm(total=iterations, desc="offline:batch", unit="it", file=sys.stderr, leave=False,
+                       disable=not sys.stderr.isatty())
         except ImportError:
             bar = None
     done = 0

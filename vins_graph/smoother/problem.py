@@ -49,6 +49,11 @@ class Options:
                         smoother:invariant: EuRoC 0.050, 0.041, 0.028, 0.022 and 0.043 m ATE at 0.5,
                         1, 1.5, 2 and 3 s; circle 0.46, 0.33 and 0.33 m at 1, 2 and 3 s
     lag                 the same in keyframes; when given it overrides lag_s
+    keyframe_period_s   a camera frame becomes a keyframe when it comes at least this long after
+                        the last keyframe (0.1 s: every frame of the 10 Hz simulator, every second
+                        one of EuRoC's 20 Hz; 0: every frame); the frames in between are skipped.
+                        On the built-in EuRoC, smoother:invariant at lag 2 s: 0.028 m at 12x real
+                        time with 0.1 s, 0.022 m at 2.2x with every frame
     max_iterations      smoother:*: Gauss-Newton/LM iterations per keyframe (1).  The window is
                         warm-started, so every keyframe is relinearized once per new keyframe
                         while it is in the window (as iSAM2 relinearizes once per update).  On
@@ -97,6 +102,7 @@ class Options:
     """
     lag: int | None = None
     lag_s: float = 2.0
+    keyframe_period_s: float = 0.1
     max_iterations: int = 1
     rel_tol: float = 1e-6
     cost_tol: float = 1e-3
@@ -244,6 +250,7 @@ class TrackBook:
         self.body_P_sensor = gtsam.Pose3(np.asarray(calib.T_IC, dtype=float))
         self.params = smart_params(opts)
         self.tracks: dict[int, Track] = {}
+        self.in_place = False          # extend smart factors in place (gtsam's smoothers need new ones)
         self.single_view_tracks = 0
         self.absorbed_factors = 0
         self.dropped_observations = 0  # drop_keyframe (gtsam baselines)
@@ -284,11 +291,24 @@ class TrackBook:
             tr.uv.append(np.array(uv, dtype=float))
             if build and len(tr.keyframes) >= 2:
                 old = tr.factor
+                if old is not None and self.in_place:
+                    # our own smoother holds its factors itself: extend the smart factor (gtsam
+                    # retriangulates when its cameras change) instead of building a new one
+                    old.add(gtsam.Point2(uv), X(k))
+                    keys, pix = self.measurements[id(old)]
+                    self.measurements[id(old)] = (keys + [X(k)], np.vstack([pix, uv]))
+                    changed.append((tr, old))
+                    continue
                 tr.factor = self._make_factor(tr)
                 changed.append((tr, old))
                 if old is not None:
                     self.measurements.pop(id(old), None)
         return changed
+
+    def absorbing(self, k):
+        """The smart factors :meth:`absorb` would return for keyframe k (nothing changes)."""
+        return [tr.factor for tr in self.tracks.values()
+                if tr.keyframes and tr.keyframes[0] <= k and tr.factor is not None]
 
     def absorb(self, k):
         """Smart factors that see keyframe k leave with it; their tracks restart empty.
@@ -363,8 +383,10 @@ def anchored(dataset, initial):
     return dataset.transformed_world(np.eye(3), -origin), initial.transformed(np.eye(3), -origin), origin
 
 
-def keyframe_schedule(dataset, t0):
-    """Keyframe times (every camera frame from t0 on) and their observations."""
+def keyframe_schedule(dataset, t0, min_period_s=0.0):
+    """Keyframe times and their observations: every camera frame from t0 on, or with
+    ``min_period_s`` the first frame at least that long after the last keyframe (the frames
+    in between are not used; the IMU is integrated across them)."""
     feats = dataset.features
     if feats.camera is not None and len(feats.camera) and np.any(np.asarray(feats.camera) != 0):
         keep = np.asarray(feats.camera) == 0
@@ -383,5 +405,12 @@ def keyframe_schedule(dataset, t0):
     times = all_times[all_times >= t0 - 1e-9]
     if len(times) == 0:
         raise DatasetError("features.csv", f"no camera frame at or after the initial time {t0:.9f}")
+    if min_period_s > 0:
+        kept, last = [], -np.inf
+        for t in times:
+            if t - last >= min_period_s - 1e-6:
+                kept.append(t)
+                last = t
+        times = np.array(kept)
     empty = (np.zeros(0, dtype=np.int64), np.zeros((0, 2)))
     return [(float(t), *by_time.get(round(float(t), 6), empty)) for t in times]

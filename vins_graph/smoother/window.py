@@ -125,7 +125,8 @@ class FixedLagSmoother:
         calib = dataset.calibration
         self.imu = ImuStream(dataset.imu, imu_params(calib), self.opts.max_imu_gap_s)
         self.tracks = TrackBook(calib, self.opts)
-        self.schedule = keyframe_schedule(dataset, initial.t)
+        self.tracks.in_place = True
+        self.schedule = keyframe_schedule(dataset, initial.t, self.opts.keyframe_period_s)
         self.opts = self.opts.resolved(self.schedule)
         self.values = gtsam.Values()     # current estimate of the window
         self.lin = gtsam.Values()        # FEJ: first estimates of the variables in a prior
@@ -279,7 +280,10 @@ class FixedLagSmoother:
         s = _jacobi(A)
         As = s[:, None] * A * s[None, :]
         try:
-            return s * scipy.linalg.cho_solve(scipy.linalg.cho_factor(As), -s * g)
+            fac = scipy.linalg.cho_factor(As)
+            if lam == 0.0:
+                self._cov_factor = (H, fac, s)       # the output covariance reuses this factorization
+            return s * scipy.linalg.cho_solve(fac, -s * g)
         except np.linalg.LinAlgError:
             self.counters["solver_failures"] += 1
             return s * np.linalg.lstsq(As, -s * g, rcond=None)[0]
@@ -356,7 +360,7 @@ class FixedLagSmoother:
         of the data and of the prior (needed for the invariance properties).
         """
         for _ in range(self.opts.max_iterations):
-            H, g = self.linearize(self.window_factors(), keys)
+            H, g = self._linearize_window(keys)
             self.last_H, self.last_keys = H, keys
             self.counters["iterations"] += 1
             step = self._solve(H, g, 0.0)
@@ -369,6 +373,44 @@ class FixedLagSmoother:
             self._step_to(self._apply(self.values, keys, step))
             if norm < self.opts.rel_tol:
                 break
+
+    def _absorbed(self, k):
+        """The factors that leave with keyframe k (its IMU and zero-motion factors, the smart factors
+        that see it), not yet removed."""
+        out = [self.imu_factors[k]] if k in self.imu_factors else []
+        return out + self.motion_factors.get(k, []) + self.tracks.absorbing(k)
+
+    def _linearize_window(self, keys):
+        """The window's (H, g); when a keyframe will leave after this step, its marginalization system too.
+
+        The factors that leave with the oldest keyframe and the prior are linearized apart from
+        the rest, at the same point, so that :meth:`marginalize_oldest` eliminates the keyframe
+        from this very linearization (a Schur complement over its 15 columns) instead of
+        relinearizing them after the step.  FEJ modes and the ground-truth test mode relinearize.
+        """
+        self._pending = None
+        reuse = not self.mode.freeze_linearization and self.truth is None
+        if not reuse or len(self.window) <= self.opts.lag:
+            return self.linearize(self.window_factors(), keys)
+        k = self.window[0]
+        absorbed = self._absorbed(k)
+        gone = {id(f) for f in absorbed}
+        H, g = self.linearize([f for f in self.window_factors() if id(f) not in gone], keys, with_prior=False)
+        order = self._marginal_order(k, absorbed)
+        Hm, gm = self.linearize(absorbed, order, with_prior=True)
+        i = Layout(keys).idx(order)
+        H[np.ix_(i, i)] += Hm
+        g[i] += gm
+        self._pending = (k, order, Hm, gm, gtsam.Values(self.values))
+        return H, g
+
+    def _marginal_order(self, k, absorbed):
+        keys = set(keyframe_keys(k))
+        for f in absorbed:
+            keys.update(f.keys())
+        if self.prior is not None:
+            keys.update(self.prior.keys)
+        return [key for key in self.window_keys() if key in keys]
 
     def _step_to(self, values):
         """Make ``values`` the estimate, moving the frozen poses by the mode's first-estimate shift."""
@@ -386,16 +428,18 @@ class FixedLagSmoother:
     def marginalize_oldest(self):
         k = self.window[0]
         mkeys = keyframe_keys(k)
+        pending = getattr(self, "_pending", None)
+        if pending is not None and pending[0] == k:
+            _, order, H, g, at = pending          # the last step's own linearization (before the step)
+        else:
+            absorbed = self._absorbed(k)
+            order = self._marginal_order(k, absorbed)
+            H, g = self.linearize(absorbed, order)
+            at = None
+        self._pending = None
         absorbed = [self.imu_factors.pop(k)] if k in self.imu_factors else []
         absorbed += self.motion_factors.pop(k, [])
         absorbed += self.tracks.absorb(k)
-        keys = set(mkeys)
-        for f in absorbed:
-            keys.update(f.keys())
-        if self.prior is not None:
-            keys.update(self.prior.keys)
-        order = [key for key in self.window_keys() if key in keys]
-        H, g = self.linearize(absorbed, order)
         lay = Layout(order)
         rest = [key for key in order if key not in mkeys]
         m, r = lay.idx(mkeys), lay.idx(rest)
@@ -415,7 +459,9 @@ class FixedLagSmoother:
         Hn = 0.5 * (Hn + Hn.T)
         self._record_smoothed(k)
         cur, _ = self._points()
-        if self.mode.freeze_linearization and self.truth is None:
+        if at is not None:
+            cur = ref_src = at                      # the prior is exact at the point it was linearized at
+        elif self.mode.freeze_linearization and self.truth is None:
             for key in rest:
                 if not self.lin.exists(key):
                     copy_key(self.lin, self.values, key)
@@ -429,7 +475,7 @@ class FixedLagSmoother:
         if self.mode.identity_jacobian:
             Hp, gp = Hn, gn - Hn @ d
         else:
-            Ji = np.linalg.inv(J)
+            Ji = self.mode.inverse(rest, J)
             Hp = Ji.T @ Hn @ Ji
             gp = Ji.T @ gn - Hp @ d
         self.prior = Prior(rest, 0.5 * (Hp + Hp.T), gp, ref)
@@ -477,13 +523,17 @@ class FixedLagSmoother:
         lay = Layout(self.last_keys)       # the window of the last linearization
         i = lay.idx(keys)
         if self._cov_factor is None or self._cov_factor[0] is not self.last_H:
+            H = self.last_H
+            sc = _jacobi(H)
             try:
-                self._cov_factor = (self.last_H, scipy.linalg.cho_factor(self.last_H))
+                self._cov_factor = (H, scipy.linalg.cho_factor(sc[:, None] * H * sc[None, :]), sc)
             except np.linalg.LinAlgError:
                 return np.full((len(i), len(i)), np.nan)
+        _, fac, sc = self._cov_factor
+        # H^-1 = S (S H S)^-1 S with the Jacobi scaling S of the solve
         rhs = np.zeros((lay.dim, len(i)))
-        rhs[i, np.arange(len(i))] = 1.0
-        return scipy.linalg.cho_solve(self._cov_factor[1], rhs)[i]
+        rhs[i, np.arange(len(i))] = sc[i]
+        return (sc[:, None] * scipy.linalg.cho_solve(fac, rhs))[i]
 
     def pose_covariance(self, k):
         """Marginal covariance of X(k) in the file's world (theta, dp) convention."""
