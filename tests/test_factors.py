@@ -114,9 +114,20 @@ def test_fej_jacobian_uses_lin_point_for_A_and_current_for_b():
     lin.insert(X(0), pose_lin)
     cur.insert(X(0), pose_cur)
     A, b = fej_jacobian(f, lin, cur)
-    np.testing.assert_allclose(A, f.linearize(lin).jacobian()[0])
-    np.testing.assert_allclose(b, -f.whitenedError(cur))
-    assert np.abs(A - f.linearize(cur).jacobian()[0]).max() > 1e-3
+
+    def numerical(at):
+        """Central differences of the whitened error under Pose3's retraction at ``at``."""
+        eps, cols = 1e-6, []
+        for e in np.eye(6):
+            plus, minus = gtsam.Values(), gtsam.Values()
+            plus.insert(X(0), at.atPose3(X(0)).retract(eps * e))
+            minus.insert(X(0), at.atPose3(X(0)).retract(-eps * e))
+            cols.append((f.whitenedError(plus) - f.whitenedError(minus)) / (2 * eps))
+        return np.column_stack(cols)
+
+    np.testing.assert_allclose(A, numerical(lin), atol=1e-7)          # the Jacobian at the lin point
+    np.testing.assert_allclose(b, -f.whitenedError(cur), atol=1e-12)  # the residual at the estimate
+    assert np.abs(A - numerical(cur)).max() > 1e-3                    # which is not the Jacobian there
 
 
 def test_bias_vector_order_is_accelerometer_first():

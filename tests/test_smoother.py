@@ -43,30 +43,40 @@ def test_marginalization_is_exact_at_ground_truth_linearization(short, mode):
                           {"ground_truth_linearization": True, "lag": 3, "keep_factors": True}).run()
     keys = [k for i in range(len(sm.schedule)) for k in keyframe_keys(i)]
     lay = Layout(keys)
-    graph = gtsam.NonlinearFactorGraph()
-    for f in _all_factors(sm):
-        graph.add(f)
-    order = gtsam.Ordering()
-    for k in keys:
-        order.push_back(k)
-    H, eta = graph.linearize(sm.truth).hessian(order)
-    g = -eta.ravel()
-    p0 = sm.prior0
-    d, J = sm.mode.local(p0.keys, p0.ref, sm.truth)
-    i = lay.idx(p0.keys)
-    H[np.ix_(i, i)] += J.T @ p0.H @ J
-    g[i] += J.T @ (p0.g + p0.H @ d)
-    dx, Sigma = -np.linalg.solve(H, g), np.linalg.inv(H)
     wk = sm.window_keys()
     iw = lay.idx(wk)
     dw = np.concatenate([sm.delta[k] for k in wk])
-    rel = np.linalg.norm(dw - dx[iw]) / np.linalg.norm(dx[iw])
     Sw = np.linalg.inv(sm.last_H)[-len(iw):, -len(iw):]
-    rel_cov = np.linalg.norm(Sw - Sigma[np.ix_(iw, iw)]) / np.linalg.norm(Sigma[np.ix_(iw, iw)])
+
+    def batch_gap(factors):
+        graph = gtsam.NonlinearFactorGraph()
+        for f in factors:
+            graph.add(f)
+        order = gtsam.Ordering()
+        for k in keys:
+            order.push_back(k)
+        H, eta = graph.linearize(sm.truth).hessian(order)
+        g = -eta.ravel()
+        p0 = sm.prior0
+        d, J = sm.mode.local(p0.keys, p0.ref, sm.truth)
+        i = lay.idx(p0.keys)
+        H[np.ix_(i, i)] += J.T @ p0.H @ J
+        g[i] += J.T @ (p0.g + p0.H @ d)
+        dx, Sigma = -np.linalg.solve(H, g), np.linalg.inv(H)
+        rel = np.linalg.norm(dw - dx[iw]) / np.linalg.norm(dx[iw])
+        rel_cov = np.linalg.norm(Sw - Sigma[np.ix_(iw, iw)]) / np.linalg.norm(Sigma[np.ix_(iw, iw)])
+        return rel, rel_cov
+
+    factors = _all_factors(sm)
+    rel, rel_cov = batch_gap(factors)
     assert rel < 1e-6 and rel_cov < 1e-6, (rel, rel_cov)
-    # a double-counted factor would be caught: count one absorbed factor twice
-    absorbed = [ev[2] for ev in sm.history if ev[0] == "marginalize"]
-    assert sum(len(a) for a in absorbed) > 0
+    # the comparison sees double counting: one absorbed smart factor counted twice moves the solution
+    absorbed = [f for ev in sm.history if ev[0] == "marginalize" for f in ev[2]
+                if isinstance(f, gtsam.SmartProjectionPoseFactorCal3_S2)]
+    assert absorbed
+    worst = max(absorbed, key=lambda f: len(f.keys()))
+    rel2, rel_cov2 = batch_gap(factors + [worst])
+    assert rel2 > 1e-3 or rel_cov2 > 1e-3, (rel2, rel_cov2)
 
 
 def test_lag_beyond_run_length_equals_batch_lm():
@@ -180,13 +190,22 @@ def test_imu_gap_is_bridged_or_refused(short):
         run_method("smoother:std", gap, RunConfig(initial=_initial(short), options={"max_imu_gap_s": 0.05}))
 
 
-def test_gtsam_baselines_run_on_the_same_stream(short):
+def test_gtsam_batch_runs_on_the_same_stream(short):
     init = _initial(short)
-    for m in ["gtsam:batch", "gtsam:isam2"]:
-        r = run_method(m, short, RunConfig(initial=init, options={"lag": 5}))
-        assert len(r.estimate.t) == len(short.frame_times)
-        assert np.all(np.isfinite(r.estimate.cov))
-        assert len(r.extra["estimate_smoothed"].t) == len(short.frame_times)
+    r = run_method("gtsam:batch", short, RunConfig(initial=init, options={"lag": 5}))
+    assert len(r.estimate.t) == len(short.frame_times)
+    assert np.all(np.isfinite(r.estimate.cov))
+    assert len(r.extra["estimate_smoothed"].t) == len(short.frame_times)
+
+
+def test_gtsam_isam2_on_the_simulator_stops_with_a_clear_error():
+    """The known limitation, stated as what happens: gtsam 4.3's Cholesky rejects the undamped window
+    within the first seconds of the circle, and the run stops with one line naming the keyframe
+    (test_baselines.py holds the accuracy bound it would have to meet, as a strict xfail)."""
+    from vins_graph.errors import DivergenceError
+    ds = simulate(SimConfig(trajectory="circle", duration=6.0, seed=1))
+    with pytest.raises(DivergenceError, match=r"gtsam:isam2 failed at keyframe \d+ .*Indeterminate linear system"):
+        run_method("gtsam:isam2", ds, RunConfig(initial=_initial(ds)))
 
 
 def test_unknown_option_is_a_config_error(short):
