@@ -40,6 +40,7 @@ from .problem import ImuStream, Options, TrackBook, anchored, imu_params, keyfra
 OFFLINE_DEFAULTS = {"offline_iterations": 100, "offline_rel_tol": 1e-6, "init_method": "smoother:invariant",
                     "offline_landmarks": "explicit"}
 PROGRESS_KEYFRAMES = 300          # a progress bar from this many keyframes on
+MARGINAL_CHUNK = 50
 
 
 @register("offline", ["batch"])
@@ -184,15 +185,21 @@ def optimize(graph, values, iterations, rel_tol, progress=False):
 
 def to_estimate(graph, values, times, origin):
     """Rows with gtsam.Marginals pose covariances in the file's world-frame convention."""
+    covs = {}
     try:
         marginals = gtsam.Marginals(graph, values)
-        cov = lambda k: marginals.marginalCovariance(X(k))  # noqa: E731
+        # one joint marginal per chunk of keyframes: a query per key walks the Bayes tree each time
+        # (0.4 s apiece on 20 s of the circle), a chunk of 50 costs about the same as one key
+        for a in range(0, len(times), MARGINAL_CHUNK):
+            keys = [X(k) for k in range(a, min(a + MARGINAL_CHUNK, len(times)))]
+            joint = marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
+            covs.update({key: joint.at(key, key) for key in keys})
     except RuntimeError:
-        cov = lambda k: np.full((6, 6), np.nan)  # noqa: E731
+        covs = {}
     rows = []
     for k, t in enumerate(times):
         T, v, b = values.atPose3(X(k)), values.atVector(V(k)), values.atConstantBias(B(k))
         M = pose_tangent_to_world(T.rotation().matrix())
         rows.append((float(t), T.translation() + origin, T.rotation().toQuaternion(), v, b.gyroscope(),
-                     b.accelerometer(), M @ cov(k) @ M.T))
+                     b.accelerometer(), M @ covs.get(X(k), np.full((6, 6), np.nan)) @ M.T))
     return rows_to_estimate(rows)
