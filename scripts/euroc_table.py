@@ -10,7 +10,7 @@ marginalize the smart factors itself (``drop_leaving_views=0``), as a plain
 GTSAM smoother does.  A method that
 fails or diverges (ATE above ``--diverged-m``) is listed as such, not hidden.
 
-    python scripts/euroc_table.py [--methods ekf:fej,smoother:invariant] [--duration 30] [--lag 30]
+    python scripts/euroc_table.py [--methods ekf:fej,smoother:invariant] [--duration 30] [--lag N]
                                   [--start-before-end 1] [--heading-check] [--set KEY=VALUE]
                                   [--json table.json] [--markdown table.md]
 
@@ -107,9 +107,9 @@ def main(argv=None):
     p.add_argument("--methods", default=None, help="comma-separated methods (default: every registered one)")
     p.add_argument("--duration", type=float, default=None, help="use only the first S seconds")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="estimator option for every method")
-    p.add_argument("--lag", type=int, default=30, metavar="N",
-                   help="keyframes in the window of smoother:* and gtsam:* (30 = 1.5 s at 20 Hz, the lag of the "
-                        "plain-GTSAM reference; 0 keeps the estimators' default)")
+    p.add_argument("--lag", type=int, default=0, metavar="N",
+                   help="keyframes in the window of smoother:* and gtsam:* (0, the default: the estimators' own "
+                        "lag_s of 2 s; 30 at 20 Hz is the plain-GTSAM reference's 1.5 s)")
     p.add_argument("--yaw-sigma-deg", type=float, default=1.0)
     p.add_argument("--start-before-end", type=float, default=0.0, metavar="S",
                    help="start S seconds before the end of the static window (1.0 gives t = 4 s on V1_01, "

@@ -47,6 +47,10 @@ STEPS = [
      "information (issues 3 and 4)",
      ["--out", "{dir}", "--jobs", "{jobs}", "--quiet", "--runs", "20", "--duration", "60",
       "--init-yaw-sigma-deg", "10", "--methods", YAW10_METHODS]),
+    ("montecarlo:offline", "offline:batch against its fixed-lag start, 10 runs of the 60 s circle from seed 1000: "
+     "ATE and NEES (issue 15)",
+     ["--out", "{dir}", "--jobs", "{jobs}", "--quiet", "--runs", "10", "--duration", "60", "--seed", "1000",
+      "--methods", "smoother:invariant,offline:batch"]),
     ("ekf_consistency", "MSCKF variants with P0 = P_base (sigma_yaw 0): NEES and RMSE (issue 3)",
      ["--out", "{dir}/ekf_consistency.json", "--jobs", "{jobs}", "--runs", "20", "--duration", "60",
       "--init-yaw-sigma-deg", "0"]),
@@ -64,9 +68,9 @@ STEPS = [
     ("euroc_table", "EuRoC V1_01_easy accuracy table and heading invariance (issue 6)",
      ["--json", "{dir}/euroc_table.json", "--markdown", "{dir}/report.md", "--heading-check"]),
     ("bench_ekf", "MSCKF timing benchmark (issue 3)", ["--out", "{dir}", "--jobs", "{jobs}"]),
-    ("bench_smoother", "smoother timing benchmark (issue 4)", ["--duration", "60"]),
-    ("bench_smoother:euroc", "smoother timing on EuRoC V1_01, lag 30, with gtsam:isam2 (issue 4)",
-     ["--data", "euroc", "--lag", "30"]),
+    ("bench_smoother", "smoother timing on the 60 s circle at the defaults (issues 4 and 15)", ["--duration", "60"]),
+    ("bench_smoother:euroc", "smoother timing on EuRoC V1_01 at the defaults, with gtsam:isam2 (issue 15)",
+     ["--data", "euroc"]),
     ("bench_frontend", "feature-tracking front-end benchmark (issue 6)", ["--json", "{dir}/bench_frontend.json"]),
 ]
 TAIL_LINES = 60
