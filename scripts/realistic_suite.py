@@ -23,8 +23,12 @@ Checks (``--check`` makes a failed one exit 1):
 * Smoother: ``smoother:invariant``, ``smoother:oc`` and ``smoother:fejt`` have no
   failed run and NEES in the band; ``smoother:invariant``'s ATE is at most 1.1
   times the best EKF's (``ekf:oc``, ``ekf:ri``, ``ekf:fej2``).
+* GTSAM (when asked for with ``--methods``): ``gtsam:batch`` and ``gtsam:isam2``
+  have no failed run and an ATE at most 1.3 times ``smoother:std``'s.
 
     python scripts/realistic_suite.py --out suite_out --jobs 2 [--runs 10] [--check]
+    python scripts/realistic_suite.py --out gtsam_out --methods smoother:std,gtsam:batch,gtsam:isam2 \
+        --trajectories circle,sine3d,figure8,handheld
 """
 import argparse
 import json
@@ -44,9 +48,11 @@ EKF_BOUNDED = ("ekf:fej2", "ekf:oc", "ekf:ri", "ekf:ideal")
 EKF_REPORTED = ("ekf:std", "ekf:fej")
 BEST_EKF = ("ekf:fej2", "ekf:oc", "ekf:ri")
 SMOOTHER_BOUNDED = ("smoother:invariant", "smoother:oc", "smoother:fejt")
+GTSAM_BOUNDED = ("gtsam:batch", "gtsam:isam2")
 MAX_ATE_M = 1.5
 IDEAL_RATIO = 1.2
 SMOOTHER_RATIO = 1.1
+GTSAM_RATIO = 1.3
 
 
 def parse_args(argv=None):
@@ -128,6 +134,14 @@ def collect(studies):
     return table
 
 
+def _failures(reasons, keep=2):
+    """The first failure reasons and a count of the rest (ten identical stops are one line)."""
+    if not reasons:
+        return "none"
+    more = f"; {len(reasons) - keep} more" if len(reasons) > keep else ""
+    return "; ".join(reasons[:keep]) + more
+
+
 def in_band(r, key):
     v = r.get(key)
     return v is not None and r["nees_band_lo"] is not None and r["nees_band_lo"] <= v <= r["nees_band_hi"]
@@ -143,7 +157,7 @@ def checks(table):
         for m in have(EKF_BOUNDED) + have(SMOOTHER_BOUNDED):
             r = rows[m]
             worst = max(r["ate_runs_m"]) if r["ate_runs_m"] else float("nan")
-            out.append((label, f"{m}: no failed run", not r["failures"], "; ".join(r["failures"]) or "none"))
+            out.append((label, f"{m}: no failed run", not r["failures"], _failures(r["failures"])))
             if m.startswith("ekf:"):
                 out.append((label, f"{m}: every run ATE <= {MAX_ATE_M} m", worst <= MAX_ATE_M,
                             f"worst {worst:.3f} m"))
@@ -154,13 +168,21 @@ def checks(table):
                             f"{v:.2f} in {band}" if v is not None else "no valid run"))
         for m in have(EKF_REPORTED):
             out.append((label, f"{m}: no failed run (reported)", not rows[m]["failures"],
-                        "; ".join(rows[m]["failures"]) or "none"))
+                        _failures(rows[m]["failures"])))
         others = [rows[m]["ate_pos_m"] for m in rows if m.startswith("ekf:") and m != "ekf:ideal"
                   and rows[m]["ate_pos_m"] is not None]
         if "ekf:ideal" in rows and others and rows["ekf:ideal"]["ate_pos_m"] is not None:
             ratio = rows["ekf:ideal"]["ate_pos_m"] / min(others)
             out.append((label, f"ekf:ideal ATE <= {IDEAL_RATIO} x best other EKF", ratio <= IDEAL_RATIO,
                         f"ratio {ratio:.2f}"))
+        for m in have(GTSAM_BOUNDED):
+            r = rows[m]
+            out.append((label, f"{m}: no failed run", not r["failures"], _failures(r["failures"])))
+            ref = rows.get("smoother:std", {}).get("ate_pos_m")
+            if ref is not None and r["ate_pos_m"] is not None:
+                ratio = r["ate_pos_m"] / ref
+                out.append((label, f"{m} ATE <= {GTSAM_RATIO} x smoother:std", ratio <= GTSAM_RATIO,
+                            f"ratio {ratio:.2f} ({r['ate_pos_m']:.3f} m against {ref:.3f} m)"))
         best = [rows[m]["ate_pos_m"] for m in have(BEST_EKF) if rows[m]["ate_pos_m"] is not None]
         inv = rows.get("smoother:invariant", {}).get("ate_pos_m")
         if best and inv is not None:

@@ -40,6 +40,10 @@ STEPS = [
      "euroc_V1_01_easy and udel_gore, 10 runs x 60 s from seed 1000: ATE, NEES and the checks of the "
      "robustness and smoother-beats-the-filter issues",
      ["--out", "{dir}", "--jobs", "{jobs}", "--quiet", "--runs", "10", "--duration", "60", "--seed", "1000"]),
+    ("realistic_suite:gtsam", "GTSAM's own fixed-lag smoothers against smoother:std on the built-in trajectories, "
+     "10 runs x 60 s from seed 1000: failures, ATE and NEES (issue 15)",
+     ["--out", "{dir}", "--jobs", "{jobs}", "--quiet", "--runs", "10", "--duration", "60", "--seed", "1000",
+      "--methods", "smoother:std,gtsam:batch,gtsam:isam2", "--trajectories", "circle,sine3d,figure8,handheld"]),
     ("montecarlo", "every method, 20 runs of the 60 s circle at 1 px: ATE and NEES (issues 3 and 4)",
      ["--out", "{dir}", "--jobs", "{jobs}", "--quiet", "--runs", "20", "--duration", "60",
       "--methods", ALL_METHODS]),

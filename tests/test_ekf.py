@@ -1,6 +1,7 @@
 """The MSCKF EKF: Jacobians, covariance mapping, observability, invariance, bad input."""
 import numpy as np
 import pytest
+from helpers_ekf import observability_ratios
 from helpers_scripts import load_script
 
 from vins_graph.ekf import MsckfFilter, ObservabilityRecorder, make_variant
@@ -244,17 +245,7 @@ def test_file_covariance_mapping_by_sampling(name):
 
 @pytest.fixture(scope="module")
 def observability():
-    ds = make_dataset(duration=10.0, seed=3)
-    out = {}
-    for name in VARIANTS:
-        rec = ObservabilityRecorder()
-        variant = make_variant(name)
-        f = MsckfFilter(ds, RunConfig(init="draw"), variant, recorder=rec)
-        N0 = variant.start_basis((f.R, f.p, f.v), f.truth)
-        f.run()
-        O = rec.matrix
-        out[name] = np.linalg.norm(O @ N0, axis=0) / (np.linalg.norm(O) * np.linalg.norm(N0, axis=0))
-    return out
+    return observability_ratios(make_dataset(duration=10.0, seed=3), VARIANTS)[0]
 
 
 @pytest.mark.parametrize("name", CONSISTENT)

@@ -122,3 +122,63 @@ def test_demo_runs_the_registered_methods_and_names_the_missing_ones(tmp_path, c
     assert cli_main(["demo", "--out", str(out), "--runs", "1", "--duration", "2", "--jobs", "0", "--quiet",
                      "--methods", "studytest:consistent"]) == 0
     assert sorted(p.name for p in out.glob("run_*")) == ["run_000"]
+
+
+def _suite_row(method, ate, nees_ori=3.0, nees_pos=3.0, failures=(), runs=None):
+    runs = [ate] * 10 if runs is None else runs
+    return dict(method=method, ate_pos_m=ate, nees_ori=nees_ori, nees_pos=nees_pos, nees_band_lo=1.68,
+                nees_band_hi=4.70, runs_failed=len(failures), ate_runs_m=runs, failures=list(failures))
+
+
+def test_realistic_suite_checks_catch_each_bound():
+    from helpers_scripts import load_script
+    suite = load_script("realistic_suite")
+    rows = {m: _suite_row(m, a) for m, a in [("ekf:fej2", 0.30), ("ekf:oc", 0.20), ("ekf:ri", 0.25),
+                                             ("ekf:ideal", 0.19), ("ekf:std", 0.40), ("smoother:invariant", 0.21),
+                                             ("smoother:oc", 0.21), ("smoother:fejt", 0.22),
+                                             ("smoother:std", 0.20), ("gtsam:batch", 0.25)]}
+    good = suite.checks({"t": (rows, None)})
+    assert good and all(ok for _, _, ok, _ in good), [c for c in good if not c[2]]
+    names = {c[1] for c in good}
+    assert {"ekf:ideal ATE <= 1.2 x best other EKF", "smoother:invariant ATE <= 1.1 x best EKF",
+            "gtsam:batch ATE <= 1.3 x smoother:std", "ekf:ri: every run ATE <= 1.5 m"} <= names
+
+    def failing(**changes):
+        bad = {m: dict(r) for m, r in rows.items()}
+        for m, fields in changes.items():
+            bad[m.replace("_", ":", 1)].update(fields)
+        return {name for _, name, ok, _ in suite.checks({"t": (bad, None)}) if not ok}
+
+    assert failing(ekf_ri=dict(ate_runs_m=[0.1] * 9 + [1.6])) == {"ekf:ri: every run ATE <= 1.5 m"}
+    assert failing(ekf_oc=dict(nees_pos=5.4)) == {"ekf:oc: position NEES in the band"}
+    assert failing(smoother_fejt=dict(nees_ori=1.5)) == {"smoother:fejt: orientation NEES in the band"}
+    assert failing(ekf_ideal=dict(ate_pos_m=0.25)) == {"ekf:ideal ATE <= 1.2 x best other EKF"}
+    assert failing(smoother_invariant=dict(ate_pos_m=0.23)) == {"smoother:invariant ATE <= 1.1 x best EKF"}
+    assert failing(gtsam_batch=dict(ate_pos_m=0.27)) == {"gtsam:batch ATE <= 1.3 x smoother:std"}
+    assert failing(ekf_std=dict(failures=["run 3: lost the images"])) == {"ekf:std: no failed run (reported)"}
+    reasons = [f"run {i}: stopped" for i in range(10)]
+    bad = {m: dict(r) for m, r in rows.items()}
+    bad["gtsam:batch"].update(failures=reasons)
+    detail = next(d for _, name, ok, d in suite.checks({"t": (bad, None)}) if name == "gtsam:batch: no failed run")
+    assert detail == "run 0: stopped; run 1: stopped; 8 more"
+
+
+def test_realistic_suite_runs_a_tiny_study_and_names_a_missing_trajectory(tmp_path, capsys):
+    from helpers_scripts import load_script
+    suite = load_script("realistic_suite")
+    out = tmp_path / "suite"
+    code = suite.main(["--out", str(out), "--runs", "1", "--duration", "4", "--trajectories", "circle",
+                       "--methods", "ekf:ri,smoother:invariant", "--jobs", "0", "--quiet", "--no-plots"])
+    assert code == 0
+    text = (out / "summary.md").read_text()
+    assert "| ekf:ri |" in text and "| smoother:invariant |" in text and "## Checks:" in text
+    import json
+    summary = json.loads((out / "summary.json").read_text())
+    row = summary["trajectories"]["circle"]["smoother:invariant"]
+    assert row["runs_failed"] == 0 and 0 < row["ate_pos_m"] < 0.1
+    assert any(c["check"] == "smoother:invariant ATE <= 1.1 x best EKF" for c in summary["checks"])
+    capsys.readouterr()
+    code = suite.main(["--out", str(tmp_path / "x"), "--trajectories", "nosuch", "--trajectory-dir", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2 and "nosuch.txt not found" in err and "Traceback" not in err
+    assert not (tmp_path / "x" / "summary.md").exists()

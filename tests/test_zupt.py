@@ -3,10 +3,10 @@ import gtsam
 import numpy as np
 import pytest
 from gtsam.symbol_shorthand import V, X
+from helpers_ekf import observability_ratios
 
 from factors.zero_velocity import body_velocity_factor, zero_motion_factor
 from vins_graph import zupt
-from vins_graph.ekf import MsckfFilter, ObservabilityRecorder, make_variant
 from vins_graph.errors import ConfigError
 from vins_graph.estimators import RunConfig, resolve_initial, run_method
 from vins_graph.initial import yaw_direction
@@ -167,18 +167,10 @@ def test_no_static_frame_while_moving(trajectory):
 
 @pytest.fixture(scope="module")
 def observability():
-    ds = static_start(duration=7.0, static=2.0, seed=5)
-    out = {}
+    ratios, counters = observability_ratios(static_start(duration=7.0, static=2.0, seed=5), VARIANTS)
     for name in VARIANTS:
-        rec = ObservabilityRecorder()
-        variant = make_variant(name)
-        f = MsckfFilter(ds, RunConfig(init="draw"), variant, recorder=rec)
-        N0 = variant.start_basis((f.R, f.p, f.v), f.truth)
-        f.run()
-        assert f.counters["zupt_updates"] > 10
-        O = rec.matrix
-        out[name] = np.linalg.norm(O @ N0, axis=0) / (np.linalg.norm(O) * np.linalg.norm(N0, axis=0))
-    return out
+        assert counters[name]["zupt_updates"] > 10, name
+    return ratios
 
 
 @pytest.mark.parametrize("name", CONSISTENT)
