@@ -270,3 +270,36 @@ def test_the_study_counts_a_lost_run_as_failed_and_says_why(tmp_path, monkeypatc
     res = load_results(tmp_path)
     (failed,) = res.failed("ekf:ri")
     assert failed.run == 1 and "lost the images" in failed.reason
+
+
+def _turning_rest(tmp_path, rest=5.0, turn_deg=0.2, duration=8.0):
+    """A trajectory file at rest for ``rest`` s while turning ``turn_deg`` about z, then along an arc."""
+    from scipy.spatial.transform import Rotation
+    t = np.arange(0.0, duration + 1e-9, 0.01)
+    u = np.maximum(t - rest, 0.0)
+    arc = 0.2 * u ** 3 / (1.0 + u)
+    p = np.column_stack([3 * np.cos(arc), 3 * np.sin(arc), np.full_like(t, 1.2)])
+    yaw = np.pi + arc + np.radians(turn_deg) * np.minimum(t, rest) / rest
+    q = Rotation.from_euler("z", yaw[:, None]).as_quat()
+    path = tmp_path / "turning_rest.txt"
+    np.savetxt(path, np.column_stack([t, p, q]), fmt="%.9f", header="timestamp tx ty tz qx qy qz qw")
+    return simulate(SimConfig(trajectory=str(path), duration=duration, seed=8))
+
+
+@pytest.mark.parametrize("name", ["ri", "oc", "ideal"])
+def test_a_turning_rest_keeps_the_filter_consistent(tmp_path, name):
+    """A body at rest still turns (0.16 deg over EuRoC V1_01's rest).  The static frames turn the
+    orientation with the gyro and let its uncertainty grow as propagation would; without that
+    the first tracks after a rest that turned 0.5 deg failed the gate by the dozen."""
+    from vins_graph.ekf import MsckfFilter, make_variant
+    ds = _turning_rest(tmp_path, turn_deg=0.5)       # 29 of 63 tracks failed when the rest did not turn
+    f = MsckfFilter(ds, RunConfig(init="truth", options={"lost_s": 0}), make_variant(name))
+    est = f.run().estimate
+    assert f.counters["zupt_updates"] > 30
+    i = int(np.searchsorted(est.t, 4.95)) - 1
+    theta = SO3.log(ds.groundtruth.state(est.t[i])[0] @ SO3.from_quat(est.q_GI[i]).T)
+    nees = theta @ np.linalg.solve(est.cov[i][:3, :3], theta)
+    assert nees < 16.3, f"orientation NEES {nees:.1f} at the end of the rest (chi2 99.9 %: 16.3)"
+    moving = [(h[1], h[2]) for h in f._health if 5.0 <= h[0] < 6.5]
+    failed, tested = np.sum(moving, axis=0)
+    assert tested >= 20 and failed <= 0.2 * tested, f"{failed} of {tested} tracks failed just after the rest"

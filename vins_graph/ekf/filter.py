@@ -58,7 +58,7 @@ from ..estimators import RunResult, resolve_initial
 from ..io import Estimate
 from .. import zupt
 from ..lie import SO3
-from .imu import BA, BG, ImuNoise, interval
+from .imu import BA, BG, TH, ImuNoise, interval
 from .update import camera_poses, left_nullspace_project, observation_blocks, triangulate
 from .variants import Ends
 
@@ -513,6 +513,39 @@ class MsckfFilter:
         ref = np.array([q for _, q in pairs]).reshape(-1, 2) * f
         return ref, now
 
+    def _static_rotation(self, T, gyro_mean):
+        """Orientation after a static interval T and the IMU state's transition, in this variant's coordinates.
+
+        A body at rest still turns a little (0.16 deg over the 4.5 s rest of EuRoC V1_01's ground
+        truth, four times the gyro noise's random walk).  The zero-velocity update takes most of
+        a turn that slow for gyro bias, so the mean follows it only in part; what matters is that
+        the orientation's uncertainty, relative to the clone the rest began at, grows through the
+        gyro bias as propagation's would.  Without it the first tracks after the rest fail the
+        gate by the dozen (26 of 47 on a simulated V1_01 run, 7 of 50 with it).  Position and
+        velocity do not move (integrating the accelerometer at rest only adds the drift of its
+        bias error), so the only coupling is the orientation's to the gyro bias, and the
+        transition keeps every variant's unobservable directions (they have no bias part).
+        """
+        w = (gyro_mean - self.bg) * T
+        Phi_w = np.eye(15)
+        Phi_w[TH, BG] = -self.R @ SO3.Jr(w) * T
+        M = self.coords.imu_map(self.p, self.v)
+        return self.R @ SO3.exp(w), M @ Phi_w @ np.linalg.inv(M)
+
+    def _static_noise(self, T):
+        """Process noise of a static interval T, in this variant's coordinates of the IMU state.
+
+        What propagation adds over T where the body turns by the gyro alone: the gyro's white
+        noise on the orientation and the biases' random walks.
+        """
+        I3 = np.eye(3)
+        Q = np.zeros((15, 15))
+        Q[TH, TH] = self.noise.sg2 * T * I3
+        Q[BG, BG] = self.noise.sbg2 * T * I3
+        Q[BA, BA] = self.noise.sba2 * T * I3
+        M = self.coords.imu_map(self.p, self.v)
+        return M @ Q @ M.T
+
     def _zero_velocity(self, t, ids, uv):
         """Zero-velocity test and update at frame t; True when the frame was static (nothing else to do)."""
         if self.zupt is None or not self.clones or t <= self.t + 1e-12:
@@ -522,12 +555,14 @@ class MsckfFilter:
             return False
         ts, gyro, accel = self.imu.segment(self.t, t)
         T, g_mean, a_mean = zupt.interval_means(ts, gyro, accel)
+        R, Phi = self._static_rotation(T, g_mean)
         P = self.P.copy()
-        P[BG, BG] += self.noise.sbg2 * T * np.eye(3)
-        P[BA, BA] += self.noise.sba2 * T * np.eye(3)
-        r = zupt.residual(self.R, self.v, self.bg, self.ba, g_mean, a_mean, self.gravity)
+        P[:15, :] = Phi @ P[:15, :]
+        P[:, :15] = P[:, :15] @ Phi.T
+        P[:15, :15] += self._static_noise(T)
+        r = zupt.residual(R, self.v, self.bg, self.ba, g_mean, a_mean, self.gravity)
         truth = self.truth.state(self.t_chain) if self.truth else None
-        R_lin, _, v_lin = self.variant.imu_point((self.R, self.p, self.v), self.first, truth)
+        R_lin, _, v_lin = self.variant.imu_point((R, self.p, self.v), self.first, truth)
         H_w = np.zeros((zupt.ROWS, len(P)))
         H_w[:, :15] = zupt.jacobian_world(R_lin, v_lin, self.gravity)
         H = H_w.copy()
@@ -535,11 +570,12 @@ class MsckfFilter:
         var = zupt.noise_variances(self.calib, T, self.zupt.opts)
         if not self.zupt.imu_static(r, H, P, var):
             return False
-        # the body has not moved: no mean propagation, no clone; the biases random-walk over T
+        # at rest: the gyro turns the orientation, position and velocity stay, no clone
         t0 = time.perf_counter()
-        self.P, self.t = P, float(t)
+        self.P, self.R, self.t = 0.5 * (P + P.T), R, float(t)
         w = 1.0 / np.sqrt(var)
         if self.recorder:
+            self.recorder.propagate(Phi)
             self.recorder.update(H * w[:, None])
         self._kalman(H * w[:, None], r * w, counter="zupt_updates")
         self.timings["update_s"] += time.perf_counter() - t0
