@@ -229,11 +229,12 @@ def plot(table, methods, path):
     fig, axes = plt.subplots(3, 1, figsize=(12, 10), sharex=True)
     width = 0.8 / max(len(methods), 1)
     x = np.arange(len(labels))
+    colors = plt.get_cmap("tab20")           # one colour per method (tab10 repeats after ten)
     for i, m in enumerate(methods):
         for ax, key in zip(axes, ("ate_pos_m", "nees_ori", "nees_pos")):
             vals = [table[label][0].get(m, {}).get(key) for label in labels]
             vals = [np.nan if v is None else v for v in vals]
-            ax.bar(x + (i - len(methods) / 2 + 0.5) * width, vals, width, label=m)
+            ax.bar(x + (i - len(methods) / 2 + 0.5) * width, vals, width, label=m, color=colors(i % 20))
     for ax, title in zip(axes, ("ATE position (m, posyaw)", "NEES orientation", "NEES position")):
         ax.set_ylabel(title)
         ax.grid(axis="y", alpha=0.3)
