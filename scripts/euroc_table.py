@@ -4,8 +4,8 @@ All methods start from the same static initialization (no ground truth) at
 the end of the detected static window and are evaluated from there to the
 end: ATE (posyaw alignment) in degrees and metres, RPE over 1, 2, 4 and 8 m,
 and the real-time factor (data seconds per wall second).  The windowed
-methods (``smoother:*``, ``gtsam:*``) get ``--lag`` keyframes (default 30,
-1.5 s at 20 Hz, as in the plain-GTSAM reference), and ``gtsam:*`` let gtsam
+methods (``smoother:*``, ``gtsam:*``) run at their own window, ``lag_s`` 2 s
+with keyframes 0.1 s apart (``--lag N`` sets N keyframes instead), and ``gtsam:*`` let gtsam
 marginalize the smart factors itself (``drop_leaving_views=0``), as a plain
 GTSAM smoother does.  A method that
 fails or diverges (ATE above ``--diverged-m``) is listed as such, not hidden.
@@ -109,7 +109,7 @@ def main(argv=None):
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="estimator option for every method")
     p.add_argument("--lag", type=int, default=0, metavar="N",
                    help="keyframes in the window of smoother:* and gtsam:* (0, the default: the estimators' own "
-                        "lag_s of 2 s; 30 at 20 Hz is the plain-GTSAM reference's 1.5 s)")
+                        "lag_s of 2 s, with keyframes 0.1 s apart)")
     p.add_argument("--yaw-sigma-deg", type=float, default=1.0)
     p.add_argument("--start-before-end", type=float, default=0.0, metavar="S",
                    help="start S seconds before the end of the static window (1.0 gives t = 4 s on V1_01, "

@@ -78,6 +78,7 @@ def main(argv=None):
 
 def nullspace(methods, duration, out=None, seed=1):
     """Nullspace energy (x, y, z, yaw) of the final window, initial prior without nullspace information."""
+    from vins_graph.errors import VinsGraphError
     from vins_graph.estimators import RunConfig, resolve_initial
     from vins_graph.io import write_json
     from vins_graph.sim import SimConfig, simulate
@@ -88,19 +89,24 @@ def nullspace(methods, duration, out=None, seed=1):
     ds = simulate(SimConfig(trajectory="circle", duration=duration, seed=seed, pixel_noise_px=1.0))
     init = resolve_initial(ds, RunConfig(init="draw"))
     opts = Options(nullspace_free_prior=True)
-    result = {}
+    result, failed = {}, {}
     for m in methods:
         family, _, variant = m.partition(":")
-        if family == "smoother":
-            e = FixedLagSmoother(ds, init, variant, opts).run().nullspace_energy()
-        elif m == "gtsam:batch":
-            e = GtsamFixedLag(ds, init, variant, opts).run().nullspace_energy()
-        else:
+        cls = FixedLagSmoother if family == "smoother" else GtsamFixedLag if m == "gtsam:batch" else None
+        if cls is None:
+            continue
+        try:
+            e = cls(ds, init, variant, opts).run().nullspace_energy()
+        except VinsGraphError as exc:
+            # Without information along the nullspace a mode that gains spurious information there can
+            # drift until its window no longer fits the features: that is a result, not a crash.
+            failed[m] = str(exc)
+            print(f"{m:20s} failed: {' '.join(str(exc).split()[:24])}", flush=True)
             continue
         result[m] = e.tolist()
         print(f"{m:20s} nullspace energy x {e[0]:.2e} y {e[1]:.2e} z {e[2]:.2e} yaw {e[3]:.2e}", flush=True)
     if out:
-        write_json(out, {"duration_s": duration, "nullspace_energy_xyz_yaw": result})
+        write_json(out, {"duration_s": duration, "nullspace_energy_xyz_yaw": result, "failed": failed})
     return 0
 
 

@@ -236,11 +236,12 @@ def test_heading_invariance_short(short, mode):
 
 
 def test_fejt_moves_every_frozen_pose_with_the_free_poses(short):
-    """fejt: after each step the frozen poses move by the mean translation of the poses not in a prior,
-    rotations kept; fej leaves them where they were."""
+    """fejt: after each step that follows a marginalization the frozen poses move by the mean translation
+    of the poses not in a prior, rotations kept; before it (keyframe 0 alone, held by the initial prior)
+    nothing moves; fej leaves them where they were."""
     moves = {}
     for mode in ("fej", "fejt"):
-        sm = FixedLagSmoother(short, _initial(short), mode, {"max_iterations": 2, "rel_tol": 0.0})
+        sm = FixedLagSmoother(short, _initial(short), mode, {"max_iterations": 2, "rel_tol": 0.0, "lag": 5})
         record = []
         step_to = sm._step_to
 
@@ -248,21 +249,45 @@ def test_fejt_moves_every_frozen_pose_with_the_free_poses(short):
             free = [X(k) for k in sm.window if not sm.lin.exists(X(k))]
             before = {key: sm.lin.atPose3(key) for key in sm.lin.keys() if gtsam.Symbol(key).chr() == ord("x")}
             d = np.mean([values.atPose3(k).translation() - sm.values.atPose3(k).translation() for k in free],
-                        axis=0) if free else np.zeros(3)           # no free pose (keyframe 0 alone): no move
+                        axis=0) if free and sm.marginalized else np.zeros(3)
             step_to(values)
-            record.append((d, before, {key: sm.lin.atPose3(key) for key in before}))
+            record.append((sm.marginalized, d, before, {key: sm.lin.atPose3(key) for key in before}))
         sm._step_to = spy
         sm.run()
-        moves[mode] = [r for r in record if r[1]]
+        moves[mode] = [r for r in record if r[2]]
     assert moves["fejt"] and len(moves["fejt"]) == len(moves["fej"])
-    for d, before, after in moves["fejt"]:
+    assert any(m == 0 for m, *_ in moves["fejt"]) and any(m > 0 for m, *_ in moves["fejt"])
+    for _, d, before, after in moves["fejt"]:
         for key, T0 in before.items():
             T1 = after[key]
             np.testing.assert_allclose(T1.translation() - T0.translation(), d, rtol=0, atol=1e-14)
             assert np.array_equal(T1.rotation().matrix(), T0.rotation().matrix())
-    assert max(np.linalg.norm(d) for d, _, _ in moves["fejt"]) > 1e-4
-    for _, before, after in moves["fej"]:
+    assert max(np.linalg.norm(d) for m, d, _, _ in moves["fejt"] if m > 0) > 1e-4
+    for _, _, before, after in moves["fej"]:
         assert all(np.array_equal(after[k].translation(), T.translation()) for k, T in before.items())
+
+
+def test_fejt_leaves_keyframe_0_where_the_initial_prior_holds_it():
+    """The mechanism of fejt's blow-ups at the default 2 s window.  Until the first marginalization the
+    only frozen pose is keyframe 0, held by the initial prior where it is (its position is unobservable),
+    while the free poses' steps correct the shape of the whole start; following their mean step moved its
+    first estimate 2-10 cm off its estimate within that window (circle, seeds 1000, 1, 2, 3; on seed 1000
+    over 60 s: position NEES 173, 7.0 now).  Now it stays within a millimetre (measured below 0.1 mm)."""
+    for seed in (1000, 1):
+        ds = simulate(SimConfig(trajectory="circle", duration=2.3, seed=seed))
+        sm = FixedLagSmoother(ds, _initial(ds), "fejt", {})
+        gaps = []
+        step_to = sm._step_to
+
+        def spy(values, sm=sm, gaps=gaps, step_to=step_to):
+            step_to(values)
+            if not sm.marginalized:
+                T_lin, T = sm.lin.atPose3(X(0)), sm.values.atPose3(X(0))
+                gaps.append(np.linalg.norm(T_lin.translation() - T.translation()))
+        sm._step_to = spy
+        sm.run()
+        assert len(gaps) >= 18 and sm.marginalized > 0, (len(gaps), sm.marginalized)
+        assert max(gaps) < 1e-3, (seed, max(gaps))
 
 
 def test_oc_prior_jacobian_maps_the_nullspace_at_the_estimate_onto_the_reference():

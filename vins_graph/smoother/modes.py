@@ -140,6 +140,15 @@ class FejTMode(FejMode):
     position NEES is 194 for ``fej``, 169 following the frozen poses' own
     mean step, 10.2 following the newest keyframe alone (wrong while several
     poses are free, in the first second) and 2.75 with this rule.
+
+    Not before the first marginalization: until then the only frozen pose is
+    keyframe 0, which the initial prior holds where it is, while the free
+    poses' steps correct the shape of the whole start (a velocity error moves
+    each pose by ``dv t``), so their mean is no common shift.  Following it
+    there moved keyframe 0's first estimate 2-10 cm off its estimate and made
+    one or two runs in ten blow up at the 2 s window (realistic suite,
+    position NEES 22.8, 27.2 and 52.8 on circle, sine3d and figure8; 3.93,
+    2.41 and 3.09 without the shift there).
     """
     name = "fejt"
 

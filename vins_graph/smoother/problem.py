@@ -56,8 +56,8 @@ class Options:
                         time with 0.1 s, 0.022 m at 2.2x with every frame
     max_iterations      smoother:*: Gauss-Newton/LM iterations per keyframe (1).  The window is
                         warm-started, so every keyframe is relinearized once per new keyframe
-                        while it is in the window (as iSAM2 relinearizes once per update).  On
-                        20 seeds of the 60 s circle, 1 and 5 iterations give for std an ATE of
+                        while it is in the window (as iSAM2 relinearizes once per update).  With a
+                        window of 10 keyframes, on 20 seeds of the 60 s circle, 1 and 5 iterations give for std an ATE of
                         0.411 and 0.414 m and a position NEES of 4.16 and 4.20 (invariant 0.416
                         and 0.420 m, 4.19 and 4.24); on EuRoC V1_01 invariant gives 0.034 m with
                         either.  1 is 3x faster than 5

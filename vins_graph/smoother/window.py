@@ -130,6 +130,7 @@ class FixedLagSmoother:
         self.opts = self.opts.resolved(self.schedule)
         self.values = gtsam.Values()     # current estimate of the window
         self.lin = gtsam.Values()        # FEJ: first estimates of the variables in a prior
+        self.marginalized = 0            # keyframes marginalized so far
         self.window: list[int] = []
         self.times: dict[int, float] = {}
         self.imu_factors: dict[int, object] = {}   # k -> CombinedImuFactor (k, k+1)
@@ -414,7 +415,11 @@ class FixedLagSmoother:
 
     def _step_to(self, values):
         """Make ``values`` the estimate, moving the frozen poses by the mode's first-estimate shift."""
-        if self.lin.size():
+        if self.lin.size() and self.marginalized:
+            # Until the first marginalization the only frozen pose is keyframe 0, held by the initial
+            # prior where it is, while the free poses' steps correct the shape of the whole start
+            # (a velocity error moves each pose by v t): their mean is no common shift, and following
+            # it moved keyframe 0's first estimate 11 cm off its estimate in 2 s (circle, seed 1000).
             free = [X(k) for k in self.window if not self.lin.exists(X(k))]
             d = self.mode.first_estimate_shift(free, self.values, values)
             if d is not None:
@@ -486,6 +491,7 @@ class FixedLagSmoother:
             if self.lin.exists(key):
                 self.lin.erase(key)
         self.window.pop(0)
+        self.marginalized += 1
         if self.history is not None:
             self.history.append(("marginalize", k, absorbed))
 
