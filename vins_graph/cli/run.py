@@ -13,7 +13,7 @@ def add_parser(sub):
     p.add_argument("--method", required=True, help="family:variant, e.g. ekf:fej or smoother:invariant (an unknown name lists the available ones)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="estimator option, repeatable (e.g. lag=10, clones=11, max_iterations=3)")
+                   help="estimator option, repeatable (e.g. lag_s=1.5, clones=11, max_iterations=3)")
     add_init_args(p)
     return p
 
