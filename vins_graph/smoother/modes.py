@@ -136,10 +136,11 @@ class FejTMode(FejMode):
     frozen poses but not out of those, and the smart factors then see
     baselines off by 20-36 % of 6 cm on the circle (9 % with this rule).
     Moving the frozen poses by the mean translation of the free poses' step
-    keeps the two sets together.  On four 30 s runs of the circle the
-    position NEES is 194 for ``fej``, 169 following the frozen poses' own
-    mean step, 10.2 following the newest keyframe alone (wrong while several
-    poses are free, in the first second) and 2.75 with this rule.
+    keeps the two sets together.  On four 30 s runs of the circle with a 1 s
+    window (before the rule below) the position NEES was 194 for ``fej``,
+    169 following the frozen poses' own mean step, 10.2 following the newest
+    keyframe alone (wrong while several poses are free, in the first second)
+    and 2.75 with this rule.
 
     Not before the first marginalization: until then the only frozen pose is
     keyframe 0, which the initial prior holds where it is, while the free

@@ -52,8 +52,9 @@ class Options:
     keyframe_period_s   a camera frame becomes a keyframe when it comes at least this long after
                         the last keyframe (0.1 s: every frame of the 10 Hz simulator, every second
                         one of EuRoC's 20 Hz; 0: every frame); the frames in between are skipped.
-                        On the built-in EuRoC, smoother:invariant at lag 2 s: 0.028 m at 12x real
-                        time with 0.1 s, 0.022 m at 2.2x with every frame
+                        On the built-in EuRoC, smoother:invariant at lag 2 s: 0.028 m with 0.1 s,
+                        0.022 m with every frame at about a fifth of the speed (12x against 2.2x
+                        real time, measured side by side)
     max_iterations      smoother:*: Gauss-Newton/LM iterations per keyframe (1).  The window is
                         warm-started, so every keyframe is relinearized once per new keyframe
                         while it is in the window (as iSAM2 relinearizes once per update).  With a

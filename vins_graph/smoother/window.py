@@ -419,7 +419,8 @@ class FixedLagSmoother:
             # Until the first marginalization the only frozen pose is keyframe 0, held by the initial
             # prior where it is, while the free poses' steps correct the shape of the whole start
             # (a velocity error moves each pose by v t): their mean is no common shift, and following
-            # it moved keyframe 0's first estimate 11 cm off its estimate in 2 s (circle, seed 1000).
+            # it moved keyframe 0's first estimate 2-10 cm off its estimate within that window (circle,
+            # seeds 1000, 1, 2, 3).
             free = [X(k) for k in self.window if not self.lin.exists(X(k))]
             d = self.mode.first_estimate_shift(free, self.values, values)
             if d is not None:
