@@ -92,8 +92,11 @@ def nullspace(methods, duration, out=None, seed=1):
     result, failed = {}, {}
     for m in methods:
         family, _, variant = m.partition(":")
-        cls = FixedLagSmoother if family == "smoother" else GtsamFixedLag if m == "gtsam:batch" else None
-        if cls is None:
+        if family == "smoother":
+            cls = FixedLagSmoother
+        elif m == "gtsam:batch":
+            cls = GtsamFixedLag
+        else:
             continue
         try:
             e = cls(ds, init, variant, opts).run().nullspace_energy()

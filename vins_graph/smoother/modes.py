@@ -154,7 +154,7 @@ class FejTMode(FejMode):
     name = "fejt"
 
     def first_estimate_shift(self, free, before, after):
-        if not free:                  # keyframe 0 alone, frozen by the initial prior
+        if not free:                  # every pose of the window is in a prior: nothing to follow
             return None
         return np.mean([after.atPose3(k).translation() - before.atPose3(k).translation() for k in free], axis=0)
 

@@ -53,15 +53,14 @@ class Options:
                         the last keyframe (0.1 s: every frame of the 10 Hz simulator, every second
                         one of EuRoC's 20 Hz; 0: every frame); the frames in between are skipped.
                         On the built-in EuRoC, smoother:invariant at lag 2 s: 0.028 m with 0.1 s,
-                        0.022 m with every frame at about a fifth of the speed (12x against 2.2x
-                        real time, measured side by side)
+                        0.022 m with every frame at about a fifth of the speed
     max_iterations      smoother:*: Gauss-Newton/LM iterations per keyframe (1).  The window is
                         warm-started, so every keyframe is relinearized once per new keyframe
                         while it is in the window (as iSAM2 relinearizes once per update).  With a
-                        window of 10 keyframes, on 20 seeds of the 60 s circle, 1 and 5 iterations give for std an ATE of
-                        0.411 and 0.414 m and a position NEES of 4.16 and 4.20 (invariant 0.416
-                        and 0.420 m, 4.19 and 4.24); on EuRoC V1_01 invariant gives 0.034 m with
-                        either.  1 is 3x faster than 5
+                        window of 10 keyframes, on 20 seeds of the 60 s circle, 1 and 5 iterations
+                        give for std an ATE of 0.411 and 0.414 m and a position NEES of 4.16
+                        and 4.20 (invariant 0.416 and 0.420 m, 4.19 and 4.24); on EuRoC V1_01
+                        invariant gives 0.034 m with either.  1 is 3x faster than 5
     rel_tol             stop when the step's norm falls below this (1e-6)
     cost_tol            stop when the predicted cost decrease is below this, and accept
                         steps that raise the cost by less (1e-3; a smart factor's error

@@ -130,7 +130,6 @@ class FixedLagSmoother:
         self.opts = self.opts.resolved(self.schedule)
         self.values = gtsam.Values()     # current estimate of the window
         self.lin = gtsam.Values()        # FEJ: first estimates of the variables in a prior
-        self.marginalized = 0            # keyframes marginalized so far
         self.window: list[int] = []
         self.times: dict[int, float] = {}
         self.imu_factors: dict[int, object] = {}   # k -> CombinedImuFactor (k, k+1)
@@ -413,14 +412,16 @@ class FixedLagSmoother:
             keys.update(self.prior.keys)
         return [key for key in self.window_keys() if key in keys]
 
+    @property
+    def marginalized(self):
+        """Keyframes marginalized so far: they are numbered from 0 and leave the window oldest first."""
+        return self.window[0] if self.window else 0
+
     def _step_to(self, values):
         """Make ``values`` the estimate, moving the frozen poses by the mode's first-estimate shift."""
+        # Not before the first marginalization: keyframe 0 alone is frozen then, held where it is by
+        # the initial prior, and the free poses' steps are no common shift (see FejTMode).
         if self.lin.size() and self.marginalized:
-            # Until the first marginalization the only frozen pose is keyframe 0, held by the initial
-            # prior where it is, while the free poses' steps correct the shape of the whole start
-            # (a velocity error moves each pose by v t): their mean is no common shift, and following
-            # it moved keyframe 0's first estimate 2-10 cm off its estimate within that window (circle,
-            # seeds 1000, 1, 2, 3).
             free = [X(k) for k in self.window if not self.lin.exists(X(k))]
             d = self.mode.first_estimate_shift(free, self.values, values)
             if d is not None:
@@ -492,7 +493,6 @@ class FixedLagSmoother:
             if self.lin.exists(key):
                 self.lin.erase(key)
         self.window.pop(0)
-        self.marginalized += 1
         if self.history is not None:
             self.history.append(("marginalize", k, absorbed))
 
