@@ -5,20 +5,22 @@ from vins_graph.ekf import MsckfFilter, ObservabilityRecorder, make_variant
 from vins_graph.estimators import RunConfig
 
 
-def observability_ratios(ds, variants):
+def observability_ratios(ds, variants, options=None):
     """{variant: |O N| / (|O| |N|) per unobservable direction (yaw, x, y, z)}, and each filter's counters.
 
     O stacks every measurement Jacobian times the transition matrices back to the start, at each
-    variant's own linearization points; N is its basis of the four directions at the start.
+    variant's own linearization points; N is its basis of the four directions at the start, and
+    of each SLAM feature at its initialization.
     """
     ratios, counters = {}, {}
     for name in variants:
         rec = ObservabilityRecorder()
         variant = make_variant(name)
-        f = MsckfFilter(ds, RunConfig(init="draw"), variant, recorder=rec)
+        f = MsckfFilter(ds, RunConfig(init="draw", options=options or {}), variant, recorder=rec)
         N0 = variant.start_basis((f.R, f.p, f.v), f.truth)
         f.run()
         O = rec.matrix
+        N0 = rec.basis(N0)
         ratios[name] = np.linalg.norm(O @ N0, axis=0) / (np.linalg.norm(O) * np.linalg.norm(N0, axis=0))
         counters[name] = dict(f.counters)
     return ratios, counters

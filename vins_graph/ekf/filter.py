@@ -30,6 +30,10 @@ Options (``RunConfig.options``)
                       chi-square gate: the state no longer agrees with the images (default 3 s;
                       0 disables).  A consistent filter fails about 5 % (the gate's probability)
     zupt, zupt_*      zero-velocity detection and update (:mod:`vins_graph.zupt`; on by default)
+    slam_features     at most this many SLAM features in the state (:mod:`vins_graph.ekf.slam`;
+                      default 0: a pure MSCKF)
+    msckf             false: every track enters the state when it triangulates (EKF V-SLAM;
+                      no cap unless slam_features is set)
 
 Static frames (:mod:`vins_graph.zupt`): when a frame passes the zero-velocity
 tests against the newest clone, the filter neither propagates the mean nor
@@ -60,11 +64,12 @@ from .. import zupt
 from ..lie import SO3
 from .imu import BA, BG, TH, ImuNoise, interval
 from .update import camera_poses, left_nullspace_project, observation_blocks, triangulate
+from .slam import SlamMap
 from .variants import Ends
 
 DEFAULTS = {"clones": 11, "max_imu_gap_s": 0.05, "chi2_gate": 0.95, "min_track": 2, "min_parallax_deg": 0.5,
             "min_depth_m": 0.1, "max_depth_m": 200.0, "pixel_noise_px": None, "triangulation_iterations": 10,
-            "update_iterations": 1, "lost_s": 3.0, "jacobian_noise": False}
+            "update_iterations": 1, "lost_s": 3.0, "jacobian_noise": False, "slam_features": 0, "msckf": True}
 COUNTERS = ("features_updated", "skipped_short_track", "skipped_poor_parallax", "skipped_triangulation",
             "skipped_chi2", "observations_nan", "frames_without_features", "frames_before_start",
             "frames_after_imu", "imu_gaps", "updates", "compressed_updates", "zupt_updates")
@@ -83,6 +88,7 @@ def parse_options(options):
         opts["min_track"] = int(opts["min_track"])
         opts["triangulation_iterations"] = int(opts["triangulation_iterations"])
         opts["update_iterations"] = int(opts["update_iterations"])
+        opts["slam_features"] = int(opts["slam_features"])
         for key in ("max_imu_gap_s", "chi2_gate", "min_parallax_deg", "min_depth_m", "max_depth_m", "lost_s"):
             opts[key] = float(opts[key])
     except (TypeError, ValueError) as exc:
@@ -93,6 +99,10 @@ def parse_options(options):
         raise ConfigError(f"ekf option min_track must be >= 2, got {opts['min_track']}")
     if not 0.0 < opts["chi2_gate"] <= 1.0:
         raise ConfigError(f"ekf option chi2_gate is a probability in (0, 1], got {opts['chi2_gate']}")
+    if opts["slam_features"] < 0:
+        raise ConfigError(f"ekf option slam_features must be >= 0, got {opts['slam_features']}")
+    if not isinstance(opts["msckf"], bool):
+        raise ConfigError(f"ekf option msckf is true or false, got {opts['msckf']!r}")
     if opts["max_imu_gap_s"] <= 0:
         raise ConfigError(f"ekf option max_imu_gap_s must be positive, got {opts['max_imu_gap_s']}")
     return opts
@@ -162,12 +172,34 @@ class ObservabilityRecorder:
     def __init__(self):
         self.T = np.eye(15)
         self.rows = []
+        self.feature_bases = []       # (3, 4) unobservable block of each SLAM feature, at its initialization
 
     def propagate(self, Phi):
         self.T[:15] = Phi @ self.T[:15]
 
-    def clone(self):
-        self.T = np.vstack([self.T, self.T[0:6]])
+    def transform(self, J):
+        self.T = J @ self.T
+
+    def clone(self, at=None):
+        at = len(self.T) if at is None else at
+        self.T = np.vstack([self.T[:at], self.T[0:6], self.T[at:]])
+
+    def add_feature(self, basis):
+        """A new state feature: its error at initialization is a new variable of the initial state."""
+        n, d = self.T.shape
+        T = np.zeros((n + 3, d + 3))
+        T[:n, :d] = self.T
+        T[n:, d:] = np.eye(3)
+        self.T = T
+        self.rows = [np.pad(r, ((0, 0), (0, 3))) for r in self.rows]
+        self.feature_bases.append(basis)
+
+    def drop(self, rows):
+        self.T = np.delete(self.T, rows, axis=0)
+
+    def basis(self, N0):
+        """The unobservable basis of the initial state: the IMU's N0 and each feature's block."""
+        return np.vstack([N0, *self.feature_bases])
 
     def marginalize(self, slot):
         keep = np.r_[0:15 + 6 * slot, 15 + 6 * slot + 6:len(self.T)]
@@ -178,7 +210,8 @@ class ObservabilityRecorder:
 
     @property
     def matrix(self):
-        return np.vstack(self.rows) if self.rows else np.zeros((0, 15))
+        d = self.T.shape[1]
+        return np.vstack([np.pad(r, ((0, 0), (0, d - r.shape[1]))) for r in self.rows]) if self.rows else np.zeros((0, d))
 
 
 class MsckfFilter:
@@ -205,6 +238,7 @@ class MsckfFilter:
         self.P = variant.initial_covariance(init, self.truth)
         self.first = (self.R, self.p, self.v)
         self.clones: list[Clone] = []
+        self.first_shift_total = np.zeros(3)     # every first-estimate shift so far (fejt)
         self._next_clone = 0
         self.tracks: dict[int, list] = {}
         px = self.opts["pixel_noise_px"] or self.calib.pixel_noise_px
@@ -213,6 +247,8 @@ class MsckfFilter:
         self.timings = {"propagate_s": 0.0, "update_s": 0.0, "per_update_s": []}
         self.zupt = zupt.Detector(self.opts["zupt"], self.calib, px) if self.opts["zupt"].zupt else None
         self._health = []               # (t, tracks failed, tracks tested) of each update
+        slam = self.opts["slam_features"] > 0 or not self.opts["msckf"]
+        self.slam = SlamMap(self, self.opts["slam_features"], self.opts["msckf"]) if slam else None
 
     # ------------------------------------------------------------ propagation
 
@@ -225,32 +261,70 @@ class MsckfFilter:
         truth = (self.truth.state(self.t_chain), self.truth.state(t)) if self.truth else (None, None)
         ends = Ends(t - self.t, self.gravity, (self.R, self.p, self.v), self.first, (R, p, v), *truth)
         Phi, Q = self.variant.phi(Phi_w, Q_w, ends)
-        P = self.P
-        P[:15, :] = Phi @ P[:15, :]
-        P[:, :15] = P[:, :15] @ Phi.T
-        P[:15, :15] += Q
-        self.P = 0.5 * (P + P.T)
+        self.P = self._propagate_covariance(self.P, Phi, Q)
         self.R, self.p, self.v, self.t = R, p, v, float(t)
         self.first, self.t_chain = (R, p, v), float(t)
-        if self.recorder:
-            self.recorder.propagate(Phi)
         self.timings["propagate_s"] += time.perf_counter() - t0
+
+    def _propagate_covariance(self, P, Phi, Q, record=True):
+        """``Phi P Phi^T + Q`` touching only the blocks that change (P is exactly symmetric).
+
+        Only the IMU rows and columns move, plus, for features in the IMU state's group, the
+        feature rows (``Phi_fI = [p_f]x (Phi_theta - E_theta)``) and their noise: O(n) per
+        interval for the MSCKF and decoupled features, O(l^2) for coupled ones.
+        """
+        coupling = self.slam.propagation_coupling(Phi, Q) if self.slam else None
+        PI = P[:15, :].copy()
+        P[:15, :] = Phi @ PI
+        if coupling is not None:
+            f, Phi_fI, Q_fI, Q_ff = coupling
+            P[f, :] += Phi_fI @ PI
+        PIc = P[:, :15].copy()
+        P[:, :15] = PIc @ Phi.T
+        P[:15, :15] += Q
+        rows = slice(0, 15)
+        if coupling is not None:
+            P[:, f] += PIc @ Phi_fI.T
+            P[f, :15] += Q_fI
+            P[:15, f] += Q_fI.T
+            P[np.ix_(f, f)] += Q_ff
+            rows = np.r_[0:15, f]
+        if self.slam is None or not self.slam.features:
+            # the MSCKF state is small (and the right-invariant P0 is symmetric only to rounding)
+            P = 0.5 * (P + P.T)
+        else:
+            # P is exactly symmetric here, so only the rows that moved need it: O(n) per row
+            sym = 0.5 * (P[rows, :] + P[:, rows].T)
+            P[rows, :] = sym
+            P[:, rows] = sym.T
+        if record:
+            self._record_transition(Phi, Q, len(P))
+        return P
+
+    def _record_transition(self, Phi, Q, n):
+        if not self.recorder:
+            return
+        J = np.eye(n)
+        J[:15, :15] = Phi
+        coupling = self.slam.propagation_coupling(Phi, Q) if self.slam else None
+        if coupling is not None:
+            J[np.ix_(coupling[0], np.arange(15))] = coupling[1]
+        self.recorder.transform(J)
 
     def augment(self):
         n = len(self.P)
-        P = np.zeros((n + 6, n + 6))
-        P[:n, :n] = self.P
-        P[n:, :n] = self.P[0:6, :]
-        P[:n, n:] = self.P[:, 0:6]
-        P[n:, n:] = self.P[0:6, 0:6]
-        self.P = P
+        at = 15 + 6 * len(self.clones)           # the new clone goes in before the SLAM features
+        order = np.r_[0:at, 0:6, at:n]
+        self.P = self.P[np.ix_(order, order)]
         true = self.truth.state(self.t)[:2] if self.truth else (None, None)
         self.clones.append(Clone(self._next_clone, self.t, self.R, self.p, self.R, self.p, *true))
         self._next_clone += 1
         if self.recorder:
-            self.recorder.clone()
+            self.recorder.clone(at)
 
     def marginalize_oldest(self):
+        if self.slam:
+            self.slam.reanchor(self.clones[0].id)
         keep = np.r_[0:15, 21:len(self.P)]
         self.P = self.P[np.ix_(keep, keep)]
         gone = self.clones.pop(0)
@@ -324,12 +398,15 @@ class MsckfFilter:
         return H, rhs
 
     def _snapshot(self):
-        return (self.R, self.p, self.v, self.bg, self.ba, [(c.R, c.p) for c in self.clones])
+        feats = [ft.p for ft in self.slam.features] if self.slam else []
+        return (self.R, self.p, self.v, self.bg, self.ba, [(c.R, c.p) for c in self.clones], feats)
 
     def _restore(self, saved):
-        self.R, self.p, self.v, self.bg, self.ba, poses = saved
+        self.R, self.p, self.v, self.bg, self.ba, poses, feats = saved
         for c, (R, p) in zip(self.clones, poses):
             c.R, c.p = R, p
+        for ft, p in zip(self.slam.features if self.slam else [], feats):
+            ft.p = p
 
     def _compress(self, H, res):
         if len(H) > len(self.P):
@@ -455,18 +532,23 @@ class MsckfFilter:
         self.R, self.p, self.v = self.coords.inject_imu(self.R, self.p, self.v, dx[:15])
         self.bg = self.bg + dx[9:12]
         self.ba = self.ba + dx[12:15]
+        if self.slam:
+            self.slam.inject(dx)      # before the clones move: an anchored feature's theta is its clone's
         for i, c in enumerate(self.clones):
             c.R, c.p = self.coords.inject_clone(c.R, c.p, dx[15 + 6 * i:21 + 6 * i])
 
     def _kalman(self, H, res, counter="updates"):
         dx, self.P = self._gain(H, res)
-        self.counters[counter] += 1
+        self.counters[counter] = self.counters.get(counter, 0) + 1
         self._inject(dx)
         shift = self.variant.first_estimate_shift(dx)
         if shift is not None:
             for c in self.clones:
                 c.p_first = c.p_first + shift
             self.first = (self.first[0], self.first[1] + shift, self.first[2])
+            if self.slam:
+                self.slam.shift_first_estimates(shift)
+            self.first_shift_total = self.first_shift_total + shift
 
     def check(self):
         P = self.P
@@ -556,10 +638,8 @@ class MsckfFilter:
         ts, gyro, accel = self.imu.segment(self.t, t)
         T, g_mean, a_mean = zupt.interval_means(ts, gyro, accel)
         R, Phi = self._static_rotation(T, g_mean)
-        P = self.P.copy()
-        P[:15, :] = Phi @ P[:15, :]
-        P[:, :15] = P[:, :15] @ Phi.T
-        P[:15, :15] += self._static_noise(T)
+        Q_static = self._static_noise(T)
+        P = self._propagate_covariance(self.P.copy(), Phi, Q_static, record=False)
         r = zupt.residual(R, self.v, self.bg, self.ba, g_mean, a_mean, self.gravity)
         truth = self.truth.state(self.t_chain) if self.truth else None
         R_lin, _, v_lin = self.variant.imu_point((R, self.p, self.v), self.first, truth)
@@ -572,10 +652,10 @@ class MsckfFilter:
             return False
         # at rest: the gyro turns the orientation, position and velocity stay, no clone
         t0 = time.perf_counter()
-        self.P, self.R, self.t = 0.5 * (P + P.T), R, float(t)
+        self.P, self.R, self.t = P, R, float(t)
         w = 1.0 / np.sqrt(var)
+        self._record_transition(Phi, Q_static, len(P))
         if self.recorder:
-            self.recorder.propagate(Phi)
             self.recorder.update(H * w[:, None])
         self._kalman(H * w[:, None], r * w, counter="zupt_updates")
         self.timings["update_s"] += time.perf_counter() - t0
@@ -584,6 +664,8 @@ class MsckfFilter:
     def step(self, t, ids, uv):
         if self._zero_velocity(t, ids, uv):
             seen = set(ids.tolist())
+            if self.slam:
+                self.slam.marginalize(self.slam.ids() - seen)
             self.update([fid for fid in self.tracks if fid not in seen])
             self.check()
             return
@@ -593,18 +675,48 @@ class MsckfFilter:
         if len(ids) == 0:
             self.counters["frames_without_features"] += 1
         clone_id = self.clones[-1].id
+        in_state = self.slam.ids() if self.slam else set()
         seen = set()
+        slam_seen = {}
         for fid, (u, v) in zip(ids.tolist(), uv.tolist()):
-            self.tracks.setdefault(fid, []).append((clone_id, u, v))
+            if fid in in_state:
+                slam_seen[fid] = (u, v)
+            else:
+                self.tracks.setdefault(fid, []).append((clone_id, u, v))
             seen.add(fid)
         lost = [fid for fid in self.tracks if fid not in seen]
-        if len(self.clones) > self.opts["clones"]:
-            oldest = self.clones[0].id
-            lost += [fid for fid, obs in self.tracks.items() if fid in seen and obs[0][0] == oldest]
-        self.update(lost)
-        if len(self.clones) > self.opts["clones"]:
+        full = len(self.clones) > self.opts["clones"]
+        oldest = self.clones[0].id
+        spanning = [fid for fid, obs in self.tracks.items() if fid in seen and obs[0][0] == oldest] if full else []
+        if self.slam:
+            self._slam_step(slam_seen, seen, lost, spanning)
+        else:
+            self.update(lost + spanning)
+        if full:
             self.marginalize_oldest()
         self.check()
+
+    def _slam_step(self, slam_seen, seen, lost, spanning):
+        """MSCKF update, then the SLAM features' update, marginalization and new features."""
+        slam = self.slam
+        if slam.msckf:
+            # the spanning tracks take the free slots; the rest are MSCKF features as before
+            k = int(min(slam.free(), len(spanning)))
+            candidates = spanning[:k]
+            self.update(lost + spanning[k:])
+        else:
+            # V-SLAM: a track joins the state as soon as it triangulates; one that ends first is dropped
+            for fid in lost:
+                del self.tracks[fid]
+            candidates = [fid for fid, obs in self.tracks.items() if len(obs) >= self.opts["min_track"]]
+        t0 = time.perf_counter()
+        slam.marginalize(slam.ids() - seen)
+        slam.update(slam_seen)
+        taken = set(slam.initialize([(fid, self.tracks[fid]) for fid in candidates]))
+        for fid in candidates:
+            if fid in taken or slam.msckf:      # a spanning track that could not start is not retried
+                del self.tracks[fid]
+        self.timings["update_s"] += time.perf_counter() - t0
 
     def run(self):
         rows = []
@@ -628,6 +740,8 @@ class MsckfFilter:
         counters = dict(self.counters)
         if self.zupt is not None:
             counters.update(self.zupt.counts)
+        if self.slam is not None:
+            counters.update(self.slam.counts)
         opts = {**self.opts, "zupt": self.opts["zupt"].as_dict()}
         info = {"counters": counters, "variant": self.variant.name,
                 "error_coordinates": self.coords.name, "options": opts,

@@ -131,6 +131,68 @@ class RightInvariantError(WorldError):
 
 
 
+# ------------------------------------------------------------ SLAM feature coordinates
+
+class WorldFeature:
+    """Additive world-frame feature error ``p_true = p_f + dp_f`` (DRI Table I, "GLOBAL")."""
+    name = "world"
+    couples_imu = False        # does propagation move the feature's error (Phi_fb != 0)?
+    anchored = False           # is the error tied to a clone (re-anchored when the clone leaves)?
+
+    def theta_owner(self, feature):
+        """Whose rotation error enters the feature's error: 'imu', a clone id, or None."""
+        return None
+
+    def inject(self, p_f, dp_f, theta):
+        return p_f + dp_f
+
+    def basis(self, p_f, up=UP_G):
+        """The four unobservable directions of the feature's error (3x4: yaw, x, y, z)."""
+        N = np.zeros((3, 4))
+        N[:, 0] = np.cross(up, p_f)
+        N[:, 1:4] = np.eye(3)
+        return N
+
+
+class ImuGroupFeature(WorldFeature):
+    """The feature in the current IMU state's group SE_(2+l)(3): ``p_true = Exp(theta) p_f + Jl(theta) rho_f``.
+
+    To first order ``rho_f = dp_f + [p_f]x theta`` with theta the IMU's rotation error, so
+    propagation, which moves theta through the gyro bias and noise, moves rho_f too
+    (DRI eq. 18: ``Phi_fb = -[p_f]x R Jr dt``) and the feature blocks of P change with every
+    step: O(l^2) per propagation.  Along yaw ``rho_f = g x p_f + p_f x g = 0``: the basis is
+    free of the estimate.
+    """
+    name = "imu-group"
+    couples_imu = True
+
+    def theta_owner(self, feature):
+        return "imu"
+
+    def inject(self, p_f, dp_f, theta):
+        return SO3.exp(theta) @ p_f + SO3.Jl(theta) @ dp_f
+
+    def basis(self, p_f, up=UP_G):
+        N = np.zeros((3, 4))
+        N[:, 1:4] = np.eye(3)
+        return N
+
+
+class AnchoredFeature(ImuGroupFeature):
+    """The feature in its anchor clone's group (DRI Sec. IV, eq. 39): ``p_true = Exp(theta_c) p_f + Jl(theta_c) dp_f``.
+
+    Clones do not propagate, so neither does the feature's error (O(l)); the yaw direction is
+    still estimate-free.  Before the anchor clone leaves the window the feature is re-anchored
+    to the newest clone (eq. 41), a linear map of the error: ``P <- J P J^T``.
+    """
+    name = "anchored"
+    couples_imu = False
+    anchored = True
+
+    def theta_owner(self, feature):
+        return feature.anchor
+
+
 # ------------------------------------------------------------ linearization
 
 class Ends:
@@ -145,6 +207,7 @@ class Ends:
 class Std:
     name = "std"
     coords = WorldError()
+    feature_coords = WorldFeature()
     needs_truth = False
 
     def phi(self, Phi_w, Q_w, ends: Ends):
@@ -163,6 +226,22 @@ class Std:
     def correct_H(self, H_th, H_p, H_f, p_N, p_f, p_lin=None):
         """Last correction of the (m, 2, 3) blocks; clones' first estimates p_N, Jacobians taken at p_lin."""
         return H_th, H_p, H_f
+
+    def slam_point(self, clone, feature, truth_p_f):
+        """(R_c, p_c, p_f) at which a SLAM feature's observation Jacobian is taken."""
+        return clone.R, clone.p, feature.p
+
+    def correct_H_slam(self, H_th, H_p, H_f, p_N, p_f_N, p_lin, p_f_lin):
+        """Last correction of a SLAM observation's world-frame (m, 2, 3) blocks.
+
+        ``p_N``: the observing clones' first estimates, ``p_f_N``: the feature's first estimate
+        (at its initialization), ``p_lin``, ``p_f_lin``: where the blocks were taken.
+        """
+        return H_th, H_p, H_f
+
+    def feature_basis(self, p_f_first, p_f_true):
+        """The feature's block of the unobservable basis, at its initialization."""
+        return self.feature_coords.basis(p_f_first)
 
     def first_estimate_shift(self, dx):
         """World translation that moves every first estimate after an update with ``dx`` (None: none)."""
@@ -200,6 +279,9 @@ class Fej(Std):
 
     def imu_point(self, current, first, truth):
         return first
+
+    def slam_point(self, clone, feature, truth_p_f):
+        return clone.R_first, clone.p_first, feature.p_first
 
     def feature_point(self, p_f, feature_ids, truth, anchors):
         # the triangulated point, kept where it is in its anchor clone's frame but placed with the
@@ -253,6 +335,13 @@ class Fej2(Fej):
     def correct_H(self, H_th, H_p, H_f, p_N, p_f, p_lin):
         return H_th - H_p @ SO3.hat_batch(p_lin - p_N), H_p, H_f
 
+    def slam_point(self, clone, feature, truth_p_f):
+        return clone.R, clone.p, feature.p
+
+    def correct_H_slam(self, H_th, H_p, H_f, p_N, p_f_N, p_lin, p_f_lin):
+        # the feature's chain direction is g x p_f_first; the observing clone's theta carries the yaw
+        return H_th - H_p @ SO3.hat_batch(p_lin - p_N) - H_f @ SO3.hat_batch(p_f_lin - p_f_N), H_p, H_f
+
 
 class Ideal(Std):
     name = "ideal"
@@ -272,6 +361,12 @@ class Ideal(Std):
 
     def feature_point(self, p_f, feature_ids, truth, anchors):
         return truth.landmarks(feature_ids)
+
+    def slam_point(self, clone, feature, truth_p_f):
+        return clone.R_true, clone.p_true, truth_p_f if np.isfinite(truth_p_f).all() else feature.p
+
+    def feature_basis(self, p_f_first, p_f_true):
+        return self.feature_coords.basis(p_f_true if np.isfinite(p_f_true).all() else p_f_first)
 
     def start_basis(self, first, truth):
         return self.coords.basis(truth.initial[1], truth.initial[2])
@@ -320,6 +415,10 @@ class Oc(Std):
         A = A - Au[:, :, None] * u[:, None, :] / np.einsum("mj,mj->m", u, u)[:, None, None]
         return A[:, :, 0:3], A[:, :, 3:6], -A[:, :, 3:6]
 
+    def correct_H_slam(self, H_th, H_p, H_f, p_N, p_f_N, p_lin, p_f_lin):
+        # OC-V-SLAM (Hesch 3.84-3.87): the feature's basis is taken at its initialization
+        return self.correct_H(H_th, H_p, H_f, p_N, np.broadcast_to(p_f_N, p_N.shape))
+
 
 class Ri(Std):
     name = "ri"
@@ -331,8 +430,40 @@ class Ri(Std):
         Phi = M1 @ Phi_w @ np.linalg.inv(M0)
         return Phi, M1 @ Q_w @ M1.T
 
+    feature_coords = ImuGroupFeature()
 
-VARIANTS = {cls.name: cls for cls in (Std, Fej, FejT, Fej2, Oc, Ri, Ideal)}
+
+class DriNaive(Ri):
+    """DRI Sec. III-A: the IMU state and clones right-invariant, the features additive (eq. 27).
+
+    The feature's yaw direction ``g x p_f`` (eq. 31) depends on the estimate, and H is taken at
+    the current one: spurious yaw information, as in std.
+    """
+    name = "dri_naive"
+    feature_coords = WorldFeature()
+
+
+class DriFej(DriNaive):
+    """DRI Sec. III-B: every p_f term of the Jacobians at the feature's first estimate.
+
+    In right-invariant clone coordinates the clone's rotation block of an observation is
+    ``H_f [p_f]x``; with ``p_f`` frozen at its first estimate it annihilates the chain's yaw
+    direction (clone ``(g, 0)``, feature ``g x p_f_first``) whatever the current estimates.
+    """
+    name = "dri_fej"
+
+    def correct_H_slam(self, H_th, H_p, H_f, p_N, p_f_N, p_lin, p_f_lin):
+        # world-frame rotation block H_f [p_f - p_c]x with p_f at its first estimate
+        return H_f @ SO3.hat_batch(np.broadcast_to(p_f_N, p_lin.shape) - p_lin), H_p, H_f
+
+
+class DriSw(DriNaive):
+    """DRI Sec. IV: each feature anchored to a clone's frame, re-anchored before that clone leaves."""
+    name = "dri_sw"
+    feature_coords = AnchoredFeature()
+
+
+VARIANTS = {cls.name: cls for cls in (Std, Fej, FejT, Fej2, Oc, Ri, Ideal, DriNaive, DriFej, DriSw)}
 
 
 def make_variant(name):
