@@ -26,7 +26,7 @@ import vins_graph._threads  # noqa: E402,F401  (one BLAS thread: the benchmark i
 
 def main(argv=None):
     from vins_graph.errors import VinsGraphError
-    from vins_graph.estimators import RunConfig, resolve_initial, run_method
+    from vins_graph.estimators import RunConfig, resolve_initial, run_method, split_method_list
     from vins_graph.sim import SimConfig, simulate
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -49,7 +49,7 @@ def main(argv=None):
         ds = simulate(SimConfig(trajectory="circle", duration=args.duration, seed=1, max_features=100))
         init = resolve_initial(ds, RunConfig(init="draw"))
     per_kf = {}
-    for m in args.methods.split(","):
+    for m in split_method_list(args.methods):
         # on EuRoC the table's settings (gtsam:isam2 only runs there with gtsam marginalizing the smart
         # factors itself; with the views dropped it stops at keyframe 95)
         if args.data == "euroc":

@@ -121,7 +121,7 @@ def main(argv=None):
     args = p.parse_args(argv)
 
     from vins_graph.cli.common import parse_options
-    from vins_graph.estimators import available_methods
+    from vins_graph.estimators import available_methods, split_method_list
     from vins_graph.io.atomic import write_json, write_text
     from vins_graph.io.eqvio import load_builtin
     from vins_graph.static_init import StaticConfig, static_initialization
@@ -131,7 +131,7 @@ def main(argv=None):
     initial = static_initialization(ds, yaw_sigma_deg=args.yaw_sigma_deg,
                                     config=StaticConfig(start_before_end_s=args.start_before_end))
     t0 = float(ds.imu.t[0])
-    methods = args.methods.split(",") if args.methods else available_methods()
+    methods = split_method_list(args.methods) if args.methods else available_methods()
     options = parse_options(args.set)
     rows = []
     for m in methods:

@@ -11,7 +11,6 @@ tables and plots, and ``report.md``.
 """
 import argparse
 import sys
-import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -41,67 +40,16 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def plot_figure(results, path):
-    """Fig. 3.3 layout: NEES (top) and RMSE (bottom), orientation (left) and position (right)."""
-    from vins_graph.study import chi2_band
-    from vins_graph.study.plots import pyplot, save_figure
-    from vins_graph.study.summary import runs_average
-
-    fig, axes = pyplot().subplots(2, 2, figsize=(11, 7), sharex=True)
-    n_max = 0
-    for i, m in enumerate(results.methods):
-        ok = results.valid(m)
-        if not ok:
-            continue
-        n_max = max(n_max, len(ok))
-        avg = runs_average(ok)
-        t = avg.t - avg.t[0]
-        for ax, y in zip(axes.ravel(), (avg.anees_ori, avg.anees_pos, avg.rmse_ori_deg, avg.rmse_pos_m)):
-            ax.plot(t, y, color=f"C{i}", lw=1.2, label=m)
-    if n_max:
-        lo, hi = chi2_band(n_max)
-        for ax in axes[0]:
-            ax.axhspan(lo, hi, color="0.85", zorder=0)
-            ax.set_yscale("log")
-    for ax, label in zip(axes.ravel(), ("orientation NEES", "position NEES", "orientation RMSE (deg)",
-                                        "position RMSE (m)")):
-        ax.set_ylabel(label)
-        ax.grid(alpha=0.3, which="both")
-    for ax in axes[1]:
-        ax.set_xlabel("time (s)")
-    axes[0, 0].legend(fontsize=8)
-    fig.suptitle(f"MSCKF variants, {n_max} runs: circle r = 5 m, 0.6 m/s, 50 features, 45 deg FoV, 1 px")
-    save_figure(fig, path)
-
-
 def run(args):
-    from vins_graph.errors import ConfigError
-    from vins_graph.estimators import split_registered
-    from vins_graph.io import write_text
-    from vins_graph.study import StudyConfig, load_results, run_study, write_report
-
-    from vins_graph.study.scenario import import_plugins
-    import_plugins(args.imports)
-    methods, missing = split_registered(args.methods)
-    if not methods:
-        raise ConfigError(f"none of {', '.join(args.methods)} is registered")
-    out = Path(args.out)
-    config = StudyConfig(duration=args.duration, runs=args.runs, methods=methods, seed=args.seed,
-                         imports=args.imports, **SETUP)
-    start = time.perf_counter()
-    run_study(config, out, jobs=args.jobs, scheduler=args.scheduler, quiet=args.quiet)
-    _, markdown = write_report(out, title="OC-MSC-KF simulation (Hesch, Sec. 3.7.2)")
-    plot_figure(load_results(out), out / "fig_3_3.png")
-    wall = time.perf_counter() - start
-    text = ("# OC-MSC-KF simulation figure, reproduced\n\n"
-            f"{args.runs} runs of {args.duration:g} s, methods {', '.join(methods)}"
-            + (f" (not registered, left out: {', '.join(missing)})" if missing else "")
-            + f"; {wall:.0f} s. Figure: fig_3_3.png (NEES and RMSE over time, as the thesis' Fig. 3.3).\n\n"
-            "Differences from the thesis: our simulator places landmarks at random depths along random "
-            "pixels when fewer than 50 are visible, and the run length is --duration.\n\n" + markdown)
-    write_text(out / "report.md", text)
-    print(text, end="")
-    return 0
+    from vins_graph.study.reproduce import reproduce
+    return reproduce(args, SETUP, title="OC-MSC-KF simulation (Hesch, Sec. 3.7.2)", figure="fig_3_3.png",
+                     figure_title="MSCKF variants, {runs} runs: circle r = 5 m, 0.6 m/s, 50 features, "
+                                  "45 deg FoV, 1 px",
+                     heading="OC-MSC-KF simulation figure, reproduced",
+                     notes="Figure: fig_3_3.png (NEES and RMSE over time, as the thesis' Fig. 3.3).\n\n"
+                           "Differences from the thesis: our simulator places landmarks at random depths "
+                           "along random pixels when fewer than 50 are visible, and the run length is "
+                           "--duration.")
 
 
 def main(argv=None):

@@ -22,5 +22,5 @@ def observability_ratios(ds, variants, options=None):
         O = rec.matrix
         N0 = rec.basis(N0)
         ratios[name] = np.linalg.norm(O @ N0, axis=0) / (np.linalg.norm(O) * np.linalg.norm(N0, axis=0))
-        counters[name] = dict(f.counters)
+        counters[name] = {**f.counters, **(f.slam.counts if f.slam else {})}
     return ratios, counters

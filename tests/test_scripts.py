@@ -182,3 +182,15 @@ def test_realistic_suite_runs_a_tiny_study_and_names_a_missing_trajectory(tmp_pa
     err = capsys.readouterr().err
     assert code == 2 and "nosuch.txt not found" in err and "Traceback" not in err
     assert not (tmp_path / "x" / "summary.md").exists()
+
+
+def test_reproduce_ocvslam_sim1_writes_the_figure_and_the_map_size(tmp_path):
+    import matplotlib.image
+    out = tmp_path / "vslam"
+    proc = run_script("reproduce_ocvslam_sim1.py", "--out", out, "--runs", 2, "--duration", 3, "--quiet",
+                      "--jobs", 0, "--methods", "ekf:oc")
+    assert proc.returncode == 0, proc.stderr
+    assert "points on the cylinder wall" in proc.stdout and "| ekf:oc |" in proc.stdout
+    for figure in ("fig_3_2.png", "yaw_100s.png"):
+        image = matplotlib.image.imread(out / figure)
+        assert image.shape[0] > 300 and image.std() > 0.01

@@ -6,6 +6,7 @@ the CLI, the Monte-Carlo study and the tests all go through :func:`run_method`.
 """
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import time
 from dataclasses import dataclass, field
@@ -74,8 +75,57 @@ def available_methods():
     return out
 
 
+def parse_value(text):
+    """An option value from text: int, float, true/false, a comma list of those, else the string."""
+    if "," in text:                      # a list of numbers, e.g. generated_depth=1,10
+        return [parse_value(part.strip()) for part in text.split(",")]
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    return text
+
+
+def split_method(method):
+    """``ekf:ri[slam_features=40,clones=15]`` -> ``("ekf:ri", {"slam_features": 40, "clones": 15})``.
+
+    Options in brackets belong to that method alone and override the run's; they make one
+    estimator with different settings two methods of a table or a study.
+    """
+    name, sep, rest = str(method).partition("[")
+    if not sep:
+        return name.strip(), {}
+    if not rest.endswith("]") or "[" in rest[:-1] or "]" in rest[:-1]:
+        raise ConfigError(f"method {method!r}: options go in one pair of brackets at the end, "
+                          f"e.g. ekf:ri[slam_features=40]")
+    options = {}
+    for item in rest[:-1].split(","):
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            raise ConfigError(f"method {method!r}: expected KEY=VALUE in the brackets, got {item!r}")
+        options[key.strip().replace("-", "_")] = parse_value(value.strip())
+    return name.strip(), options
+
+
+def split_method_list(text):
+    """Comma-separated methods, commas inside brackets kept: ``a:b,c:d[x=1,y=2]`` -> two methods."""
+    out, depth, cur = [], 0, ""
+    for ch in str(text):
+        depth += (ch == "[") - (ch == "]")
+        if ch == "," and depth == 0:
+            out.append(cur)
+            cur = ""
+        else:
+            cur += ch
+    out.append(cur)
+    return [m.strip() for m in out if m.strip()]
+
+
 def make_estimator(method):
-    family, _, variant = method.partition(":")
+    family, _, variant = split_method(method)[0].partition(":")
     entry = _load(family)
     if entry is None or variant not in entry[0]:
         raise ConfigError(f"unknown method {method!r}; available: {', '.join(available_methods()) or 'none'}")
@@ -98,6 +148,9 @@ def run_method(method, dataset, config: RunConfig | None = None) -> RunResult:
     """Run one method on a dataset and add the wall time to its info."""
     config = config or RunConfig()
     estimator = make_estimator(method)
+    own = split_method(method)[1]
+    if own:
+        config = dataclasses.replace(config, options={**config.options, **own})
     start = time.perf_counter()
     result = estimator.run(dataset, config)
     wall = time.perf_counter() - start

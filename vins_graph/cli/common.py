@@ -16,26 +16,14 @@ def add_init_args(p):
 
 def parse_options(pairs):
     """``["lag=10", "clones=11", "depth=1,10"]`` -> {"lag": 10, "clones": 11, "depth": [1, 10]} (numbers parsed)."""
+    from ..estimators import parse_value
     out = {}
     for item in pairs or []:
         key, sep, value = item.partition("=")
         if not sep or not key:
             raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
-        out[key.strip().replace("-", "_")] = _value(value.strip())
+        out[key.strip().replace("-", "_")] = parse_value(value.strip())
     return out
-
-
-def _value(s):
-    if "," in s:                      # a list of numbers, e.g. generated_depth=1,10
-        return [_value(part.strip()) for part in s.split(",")]
-    for cast in (int, float):
-        try:
-            return cast(s)
-        except ValueError:
-            pass
-    if s.lower() in ("true", "false"):
-        return s.lower() == "true"
-    return s
 
 
 def run_config(args):

@@ -52,7 +52,8 @@ def study_config(args, methods):
 
 
 def parse_methods(text):
-    return [m.strip() for m in str(text).split(",") if m.strip()]
+    from ..estimators import split_method_list
+    return split_method_list(text)
 
 
 def add_parser(sub):

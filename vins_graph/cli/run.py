@@ -1,5 +1,6 @@
 """vins-graph run: one estimator on one dataset."""
 import argparse
+import sys
 
 
 def add_parser(sub):
@@ -32,6 +33,8 @@ def main(args):
                       initial_state=config.initial.to_dict(), options=config.options)
     info.update(result.info)
     write_run_outputs(args.out, result.estimate, info, result.extra)
+    for warning in result.info.get("warnings", []):
+        print(f"warning: {warning}", file=sys.stderr)
     rtf = result.info.get("real_time_factor")
     print(f"{args.method}: {len(result.estimate.t)} estimates written to {args.out}"
           + (f" (real-time factor {rtf:.1f}x)" if rtf else ""))

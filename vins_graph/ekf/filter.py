@@ -32,8 +32,8 @@ Options (``RunConfig.options``)
     zupt, zupt_*      zero-velocity detection and update (:mod:`vins_graph.zupt`; on by default)
     slam_features     at most this many SLAM features in the state (:mod:`vins_graph.ekf.slam`;
                       default 0: a pure MSCKF)
-    msckf             false: every track enters the state when it triangulates (EKF V-SLAM;
-                      no cap unless slam_features is set)
+    msckf             false: no MSCKF update; every track that spans the window enters the state
+                      (EKF V-SLAM; no cap unless slam_features is set) and shorter ones are dropped
 
 Static frames (:mod:`vins_graph.zupt`): when a frame passes the zero-velocity
 tests against the newest clone, the filter neither propagates the mean nor
@@ -88,7 +88,10 @@ def parse_options(options):
         opts["min_track"] = int(opts["min_track"])
         opts["triangulation_iterations"] = int(opts["triangulation_iterations"])
         opts["update_iterations"] = int(opts["update_iterations"])
-        opts["slam_features"] = int(opts["slam_features"])
+        L = opts["slam_features"]
+        if isinstance(L, bool) or not float(L).is_integer():
+            raise ConfigError(f"ekf option slam_features must be a whole number >= 0, got {L!r}")
+        opts["slam_features"] = int(L)
         for key in ("max_imu_gap_s", "chi2_gate", "min_parallax_deg", "min_depth_m", "max_depth_m", "lost_s"):
             opts[key] = float(opts[key])
     except (TypeError, ValueError) as exc:
@@ -100,7 +103,7 @@ def parse_options(options):
     if not 0.0 < opts["chi2_gate"] <= 1.0:
         raise ConfigError(f"ekf option chi2_gate is a probability in (0, 1], got {opts['chi2_gate']}")
     if opts["slam_features"] < 0:
-        raise ConfigError(f"ekf option slam_features must be >= 0, got {opts['slam_features']}")
+        raise ConfigError(f"ekf option slam_features must be a whole number >= 0, got {opts['slam_features']}")
     if not isinstance(opts["msckf"], bool):
         raise ConfigError(f"ekf option msckf is true or false, got {opts['msckf']!r}")
     if opts["max_imu_gap_s"] <= 0:
@@ -249,6 +252,10 @@ class MsckfFilter:
         self._health = []               # (t, tracks failed, tracks tested) of each update
         slam = self.opts["slam_features"] > 0 or not self.opts["msckf"]
         self.slam = SlamMap(self, self.opts["slam_features"], self.opts["msckf"]) if slam else None
+        self.warnings = []
+        if self.slam is None and variant.needs_slam_features:
+            self.warnings.append(f"ekf:{variant.name} without SLAM features (slam_features=0) is the MSCKF "
+                                 f"form of ekf:ri; pass --set slam_features=L")
 
     # ------------------------------------------------------------ propagation
 
@@ -697,26 +704,32 @@ class MsckfFilter:
         self.check()
 
     def _slam_step(self, slam_seen, seen, lost, spanning):
-        """MSCKF update, then the SLAM features' update, marginalization and new features."""
+        """MSCKF update, then the SLAM features' update, marginalization and new features.
+
+        A track alive when it spans the window takes a free slot; the others, and the tracks
+        that end, are MSCKF features (dropped in V-SLAM, which has no MSCKF update).
+        """
         slam = self.slam
+        k = int(min(slam.free(), len(spanning)))
+        candidates, rest = spanning[:k], lost + spanning[k:]
         if slam.msckf:
-            # the spanning tracks take the free slots; the rest are MSCKF features as before
-            k = int(min(slam.free(), len(spanning)))
-            candidates = spanning[:k]
-            self.update(lost + spanning[k:])
+            self.update(rest)
         else:
-            # V-SLAM: a track joins the state as soon as it triangulates; one that ends first is dropped
-            for fid in lost:
+            for fid in rest:
                 del self.tracks[fid]
-            candidates = [fid for fid, obs in self.tracks.items() if len(obs) >= self.opts["min_track"]]
         t0 = time.perf_counter()
         slam.marginalize(slam.ids() - seen)
         slam.update(slam_seen)
         taken = set(slam.initialize([(fid, self.tracks[fid]) for fid in candidates]))
-        for fid in candidates:
-            if fid in taken or slam.msckf:      # a spanning track that could not start is not retried
-                del self.tracks[fid]
         self.timings["update_s"] += time.perf_counter() - t0
+        failed = [fid for fid in candidates if fid not in taken]
+        for fid in taken:
+            del self.tracks[fid]
+        if slam.msckf:
+            self.update(failed)        # a track that could not start as a SLAM feature stays an MSCKF one
+        else:
+            for fid in failed:
+                del self.tracks[fid]
 
     def run(self):
         rows = []
@@ -743,7 +756,7 @@ class MsckfFilter:
         if self.slam is not None:
             counters.update(self.slam.counts)
         opts = {**self.opts, "zupt": self.opts["zupt"].as_dict()}
-        info = {"counters": counters, "variant": self.variant.name,
+        info = {"counters": counters, "variant": self.variant.name, "warnings": list(self.warnings),
                 "error_coordinates": self.coords.name, "options": opts,
                 "timings": {"propagate_s": self.timings["propagate_s"], "update_s": self.timings["update_s"],
                             "per_update_s": self.timings["per_update_s"]}}

@@ -1,8 +1,9 @@
 """SLAM features: long tracks kept in the EKF state instead of being marginalized.
 
 A track still alive when it spans the full clone window takes a free slot (at most
-``slam_features`` of them); with ``msckf=false`` every track enters the state as soon
-as it triangulates (EKF V-SLAM).  The other tracks stay MSCKF features.
+``slam_features`` of them); the other tracks stay MSCKF features.  With ``msckf=false``
+there is no MSCKF update and no cap: every track that spans the window enters the
+state (EKF V-SLAM), shorter ones are dropped.
 
 State layout: the IMU block (15), the clones (6 each), then the features (3 each), in
 the variant's feature coordinates (:mod:`vins_graph.ekf.variants`: additive world,
@@ -25,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import DivergenceError
 from ..lie import SO3
 from .update import camera_poses, observation_blocks, project, triangulate
 
@@ -49,7 +51,8 @@ class SlamMap:
         self.msckf = msckf
         self.features: list[SlamFeature] = []
         self.counts = dict.fromkeys(("slam_initialized", "slam_init_rejected", "slam_observations",
-                                     "slam_rejected_chi2", "slam_marginalized", "slam_anchor_changes"), 0)
+                                     "slam_rejected_chi2", "slam_marginalized", "slam_removed_behind",
+                                     "slam_anchor_changes"), 0)
 
     # ------------------------------------------------------------ layout
 
@@ -131,7 +134,12 @@ class SlamMap:
     # ------------------------------------------------------------ per-frame update
 
     def update(self, seen):
-        """Update with every SLAM feature seen in the newest frame (``seen``: id -> normalized uv)."""
+        """Update with every SLAM feature seen in the newest frame (``seen``: id -> normalized uv).
+
+        A feature that is (or an update puts) closer than ``min_depth_m`` to, or behind, the camera
+        that sees it is removed from the state and counted (``slam_removed_behind``).
+        """
+        self._remove_behind(seen)
         f = self.f
         idx = [j for j, ft in enumerate(self.features) if ft.id in seen]
         if not idx:
@@ -142,7 +150,7 @@ class SlamMap:
         p_first = np.stack([ft.p_first for ft in feats])
         obs = [(slot, k) for k in range(len(feats))]
         uv = np.array([seen[ft.id] for ft in feats])
-        r, depth = self._residuals(obs, p_cur, uv)
+        r, _ = self._residuals(obs, p_cur, uv)
         Hc, Hf, Hx = self._rows(obs, feats, p_cur, p_first)
         n = len(f.P)
         H = np.zeros((2 * len(feats), n))
@@ -160,7 +168,7 @@ class SlamMap:
         S += np.eye(2)
         rr = r.reshape(-1, 2)
         d2 = np.einsum("ki,ki->k", rr, np.linalg.solve(S, rr[:, :, None])[:, :, 0])
-        ok = (d2 < f._threshold(2)) & (depth > f.opts["min_depth_m"])
+        ok = d2 < f._threshold(2)
         self.counts["slam_rejected_chi2"] += int((~ok).sum())
         self.counts["slam_observations"] += int(ok.sum())
         if not ok.any():
@@ -170,6 +178,18 @@ class SlamMap:
         if f.recorder:
             f.recorder.update(H)
         f._kalman(*f._compress(H, r), counter="slam_updates")
+        self._remove_behind(seen)
+
+    def _remove_behind(self, seen):
+        idx = [j for j, ft in enumerate(self.features) if ft.id in seen]
+        if not idx:
+            return
+        slot = len(self.f.clones) - 1
+        p_cur = np.stack([self.features[j].p for j in idx])
+        _, depth = self._residuals([(slot, k) for k in range(len(idx))], p_cur, np.zeros((len(idx), 2)))
+        behind = {self.features[j].id for j, d in zip(idx, depth) if not d > self.f.opts["min_depth_m"]}
+        if behind:
+            self.marginalize(behind, counter="slam_removed_behind")
 
     # ------------------------------------------------------------ initialization
 
@@ -255,7 +275,7 @@ class SlamMap:
 
     # ------------------------------------------------------------ leaving the state
 
-    def marginalize(self, fids):
+    def marginalize(self, fids, counter="slam_marginalized"):
         f = self.f
         drop = [j for j, ft in enumerate(self.features) if ft.id in fids]
         if not drop:
@@ -266,7 +286,7 @@ class SlamMap:
         if f.recorder:
             f.recorder.drop(gone)
         self.features = [ft for j, ft in enumerate(self.features) if j not in set(drop)]
-        self.counts["slam_marginalized"] += len(drop)
+        self.counts[counter] += len(drop)
 
     def reanchor(self, old_id):
         """Move the features anchored to clone ``old_id`` onto the newest clone (DRI eq. 41).
@@ -290,6 +310,12 @@ class SlamMap:
         J = np.eye(len(f.P))
         J[np.ix_(rows, src)] += A
         f.P = _apply_rows(f.P, rows, src, A)
+        for j in moved:
+            block = f.P[np.ix_(self.cols(j), self.cols(j))]
+            if not np.all(np.isfinite(block)) or np.linalg.eigvalsh(block)[0] <= 0:
+                raise DivergenceError(f"ekf:{f.variant.name} diverged at t={f.t:.6f}: the covariance of SLAM "
+                                      f"feature {self.features[j].id} is not positive definite after its anchor "
+                                      f"change (min eigenvalue {np.linalg.eigvalsh(block)[0]:.3g})")
         if f.recorder:
             f.recorder.transform(J)
         for j in moved:

@@ -209,6 +209,7 @@ class Std:
     coords = WorldError()
     feature_coords = WorldFeature()
     needs_truth = False
+    needs_slam_features = False      # without them the variant is the MSCKF form of another
 
     def phi(self, Phi_w, Q_w, ends: Ends):
         return Phi_w, Q_w
@@ -441,6 +442,7 @@ class DriNaive(Ri):
     """
     name = "dri_naive"
     feature_coords = WorldFeature()
+    needs_slam_features = True
 
 
 class DriFej(DriNaive):

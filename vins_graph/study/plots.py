@@ -92,6 +92,36 @@ def plot_nees(results: Results, path):
     return save_figure(fig, path)
 
 
+def plot_nees_rmse(results: Results, path, title):
+    """Hesch's figure layout (thesis Figs. 3.2, 3.3): NEES (top, log, chi^2 95% band) and RMSE (bottom),
+    orientation (left) and position (right), run averages over time."""
+    fig, axes = pyplot().subplots(2, 2, figsize=(11, 7), sharex=True)
+    n_max = 0
+    for i, m in enumerate(results.methods):
+        ok = results.valid(m)
+        if not ok:
+            continue
+        n_max = max(n_max, len(ok))
+        avg = runs_average(ok)
+        t = avg.t - avg.t[0]
+        for ax, y in zip(axes.ravel(), (avg.anees_ori, avg.anees_pos, avg.rmse_ori_deg, avg.rmse_pos_m)):
+            ax.plot(t, y, color=f"C{i}", lw=1.2, label=m)
+    if n_max:
+        lo, hi = chi2_band(n_max)
+        for ax in axes[0]:
+            ax.axhspan(lo, hi, color="0.85", zorder=0)
+            ax.set_yscale("log")
+    for ax, label in zip(axes.ravel(), ("orientation NEES", "position NEES", "orientation RMSE (deg)",
+                                        "position RMSE (m)")):
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3, which="both")
+    for ax in axes[1]:
+        ax.set_xlabel("time (s)")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(title.format(runs=n_max))
+    return save_figure(fig, path)
+
+
 def example_run(results: Results):
     """The first run that most methods finished."""
     counts = {}
@@ -104,7 +134,8 @@ def example_run(results: Results):
     return min(r for r, c in counts.items() if c == best)
 
 
-def plot_yaw(results: Results, path, run=None):
+def plot_yaw(results: Results, path, run=None, t_max=None):
+    """One run's yaw error and its +-3 sigma bounds per method (the first ``t_max`` seconds, if given)."""
     plt = pyplot()
     run = example_run(results) if run is None else run
     methods = [m for m in results.methods if any(p.run == run for p in results.valid(m))]
@@ -114,6 +145,9 @@ def plot_yaw(results: Results, path, run=None):
         pt = next(p for p in results.valid(m) if p.run == run).metrics["per_time"]
         t = np.asarray(pt["t"], dtype=float)
         err, sigma = np.asarray(pt["yaw_err_deg"]), np.asarray(pt["yaw_sigma_deg"])
+        if t_max is not None:
+            keep = t - t[0] <= t_max
+            t, err, sigma = t[keep], err[keep], sigma[keep]
         ax.plot(t - t[0], err, color="C0", lw=1.2, label="yaw error")
         ax.plot(t - t[0], 3 * sigma, color="C3", lw=1.0, ls="--", label="+-3 sigma")
         ax.plot(t - t[0], -3 * sigma, color="C3", lw=1.0, ls="--")

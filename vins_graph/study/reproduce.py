@@ -1,0 +1,41 @@
+"""The common run of the figure-reproduction scripts: a study, its report, one NEES/RMSE figure."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+
+def reproduce(args, setup, *, title, figure, figure_title, heading, notes, options=None, yaw_figure=None,
+              yaw_seconds=None):
+    """Run the study of ``setup`` (StudyConfig fields) for ``args`` (out, runs, duration, methods, seed,
+    jobs, scheduler, imports, quiet); write the report, ``figure`` (and ``yaw_figure``: one run's yaw
+    error and 3-sigma bounds over the first ``yaw_seconds``) and ``report.md``; print the report."""
+    from ..errors import ConfigError
+    from ..estimators import split_registered
+    from ..io import write_text
+    from . import StudyConfig, load_results, run_study, write_report
+    from .plots import plot_nees_rmse, plot_yaw
+    from .scenario import import_plugins
+
+    import_plugins(args.imports)
+    methods, missing = split_registered(args.methods)
+    if not methods:
+        raise ConfigError(f"none of {', '.join(args.methods)} is registered")
+    out = Path(args.out)
+    config = StudyConfig(duration=args.duration, runs=args.runs, methods=methods, seed=args.seed,
+                         imports=args.imports, options=dict(options or {}), **setup)
+    start = time.perf_counter()
+    run_study(config, out, jobs=args.jobs, scheduler=args.scheduler, quiet=args.quiet)
+    _, markdown = write_report(out, title=title)
+    results = load_results(out)
+    plot_nees_rmse(results, out / figure, figure_title)
+    if yaw_figure:
+        plot_yaw(results, out / yaw_figure, t_max=yaw_seconds)
+    wall = time.perf_counter() - start
+    text = (f"# {heading}\n\n"
+            f"{args.runs} runs of {args.duration:g} s, methods {', '.join(methods)}"
+            + (f" (not registered, left out: {', '.join(missing)})" if missing else "")
+            + f"; {wall:.0f} s. {notes}\n\n" + markdown)
+    write_text(out / "report.md", text)
+    print(text, end="")
+    return 0
