@@ -16,10 +16,11 @@ every trajectory, the per-trajectory tables and the checks below),
 
 Checks (``--check`` makes a failed one exit 1):
 
-* EKF: ``ekf:fej2``, ``ekf:oc``, ``ekf:ri`` and ``ekf:ideal`` have no failed run,
+* EKF: ``ekf:fej2``, ``ekf:oc``, ``ekf:ri``, ``ekf:ideal`` and, with 40 SLAM
+  features, ``ekf:dri_fej``, ``ekf:dri_sw`` and ``ekf:ri`` have no failed run,
   no run above 1.5 m ATE, and time-averaged NEES (orientation and position) in
   the chi-square band of their runs; ``ekf:ideal``'s ATE is at most 1.2 times
-  the best other EKF's; ``ekf:std`` and ``ekf:fej`` have no failed run.
+  the best other MSCKF's; ``ekf:std`` and ``ekf:fej`` have no failed run.
 * Smoother: ``smoother:invariant``, ``smoother:oc`` and ``smoother:fejt`` have no
   failed run and NEES in the band; ``smoother:invariant``'s ATE is at most 1.1
   times the best EKF's (``ekf:oc``, ``ekf:ri``, ``ekf:fej2``).
@@ -44,7 +45,8 @@ from vins_graph import _threads  # noqa: E402,F401  (one BLAS thread per process
 BUILTINS = ("circle", "sine3d", "figure8", "handheld")
 FILES = ("euroc_V1_01_easy", "udel_gore")
 DEFAULT_DIR = REPO.parent / "shared" / "data" / "trajectories"
-EKF_BOUNDED = ("ekf:fej2", "ekf:oc", "ekf:ri", "ekf:ideal")
+SLAM_METHODS = ("ekf:dri_fej[slam_features=40]", "ekf:dri_sw[slam_features=40]", "ekf:ri[slam_features=40]")
+EKF_BOUNDED = ("ekf:fej2", "ekf:oc", "ekf:ri", "ekf:ideal") + SLAM_METHODS
 EKF_REPORTED = ("ekf:std", "ekf:fej")
 BEST_EKF = ("ekf:fej2", "ekf:oc", "ekf:ri")
 SMOOTHER_BOUNDED = ("smoother:invariant", "smoother:oc", "smoother:fejt")
@@ -96,8 +98,12 @@ def resolve_trajectories(names, folder):
 
 
 def default_methods():
+    """Every ekf:* and smoother:* method (the decoupled ekf variants only with their SLAM features)."""
+    from vins_graph.ekf.variants import VARIANTS
     from vins_graph.estimators import available_methods
-    return [m for m in available_methods() if m.split(":")[0] in ("ekf", "smoother")]
+    plain = [m for m in available_methods() if m.split(":")[0] in ("ekf", "smoother")
+             and not (m.startswith("ekf:") and VARIANTS[m.split(":")[1]].needs_slam_features)]
+    return plain + list(SLAM_METHODS)
 
 
 def run_suite(args):
@@ -169,8 +175,9 @@ def checks(table):
         for m in have(EKF_REPORTED):
             out.append((label, f"{m}: no failed run (reported)", not rows[m]["failures"],
                         _failures(rows[m]["failures"])))
+        # ideal is an MSCKF: it is compared with the other MSCKFs, not with the SLAM-feature filters
         others = [rows[m]["ate_pos_m"] for m in rows if m.startswith("ekf:") and m != "ekf:ideal"
-                  and rows[m]["ate_pos_m"] is not None]
+                  and "slam_features" not in m and rows[m]["ate_pos_m"] is not None]
         if "ekf:ideal" in rows and others and rows["ekf:ideal"]["ate_pos_m"] is not None:
             ratio = rows["ekf:ideal"]["ate_pos_m"] / min(others)
             out.append((label, f"ekf:ideal ATE <= {IDEAL_RATIO} x best other EKF", ratio <= IDEAL_RATIO,

@@ -65,10 +65,16 @@ STEPS = [
      ["--heading", "--duration", "60", "--out", "{dir}/heading.json"]),
     ("smoother_consistency:nullspace", "smoother nullspace energy after 30 s (issue 4)",
      ["--nullspace", "--duration", "30", "--out", "{dir}/nullspace.json"]),
-    ("reproduce_dri_tables", "DRI-VINS Tables II/III on udel_gore, 1 and 3 px (issue 5)",
+    ("reproduce_dri_tables", "DRI-VINS Tables II/III on udel_gore, 1 and 3 px, 40 SLAM features (issues 5, 16)",
      ["--out", "{dir}", "--jobs", "{jobs}", "--quiet", "--runs", "20"]),
     ("reproduce_ocvins_fig", "OC-MSC-KF Fig. 3.3: NEES and RMSE of std/oc/fej/ri/ideal (issue 5)",
      ["--out", "{dir}", "--jobs", "{jobs}", "--quiet"]),
+    ("euroc_table:slam", "EuRoC V1_01_easy: SLAM features against the MSCKF (issue 16)",
+     ["--methods", "ekf:fej2,ekf:ri,ekf:dri_sw[slam_features=40],ekf:dri_fej[slam_features=40],"
+      "ekf:ri[slam_features=40],ekf:fej2[slam_features=40]", "--json", "{dir}/euroc_slam.json",
+      "--markdown", "{dir}/report.md"]),
+    ("reproduce_ocvslam_sim1", "OC-V-SLAM Fig. 3.2: EKF V-SLAM std/oc/ideal/fej/ri/dri_sw, 20 runs x 300 s "
+     "(issue 16)", ["--out", "{dir}", "--jobs", "{jobs}", "--quiet"]),
     ("euroc_table", "EuRoC V1_01_easy accuracy table and heading invariance (issue 6)",
      ["--json", "{dir}/euroc_table.json", "--markdown", "{dir}/report.md", "--heading-check"]),
     ("bench_ekf", "MSCKF timing benchmark (issue 3)", ["--out", "{dir}", "--jobs", "{jobs}"]),
@@ -76,6 +82,8 @@ STEPS = [
     ("bench_smoother:euroc", "smoother timing on EuRoC V1_01 at the defaults, with gtsam:isam2 (issue 15)",
      ["--data", "euroc"]),
     ("bench_frontend", "feature-tracking front-end benchmark (issue 6)", ["--json", "{dir}/bench_frontend.json"]),
+    ("bench_slam_propagation", "SLAM-feature covariance propagation per camera interval: O(l) for the "
+     "decoupled errors, O(l^2) for ri (issue 16)", ["--json"]),
 ]
 TAIL_LINES = 60
 

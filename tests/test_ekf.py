@@ -7,7 +7,7 @@ from helpers_scripts import load_script
 from vins_graph.ekf import MsckfFilter, ObservabilityRecorder, make_variant
 from vins_graph.ekf.imu import ImuNoise, interval
 from vins_graph.ekf.update import camera_poses, observation_blocks, project
-from vins_graph.ekf.variants import Ends, RightInvariantError, WorldError
+from vins_graph.ekf.variants import Ends, LeftInvariantError, RightInvariantError, WorldError
 from vins_graph.errors import ConfigError, DatasetError, DivergenceError
 from vins_graph.estimators import RunConfig, resolve_initial, run_method
 from vins_graph.io import Calibration, Features, ImuData
@@ -45,12 +45,15 @@ def own_error(coords, y, y0):
     if isinstance(coords, RightInvariantError):
         xi = SE23.log(SE23.make(y[0], y[2], y[1]) @ SE23.inv(SE23.make(y0[0], y0[2], y0[1])))
         e = np.r_[xi[0:3], xi[6:9], xi[3:6]]          # SE23 order (theta, v, p) -> ours (theta, p, v)
+    elif isinstance(coords, LeftInvariantError):
+        xi = SE23.log(SE23.inv(SE23.make(y0[0], y0[2], y0[1])) @ SE23.make(y[0], y[2], y[1]))
+        e = np.r_[xi[0:3], xi[6:9], xi[3:6]]
     else:
         e = np.r_[SO3.log(y[0] @ y0[0].T), y[1] - y0[1], y[2] - y0[2]]
     return np.r_[e, y[3] - y0[3], y[4] - y0[4]]
 
 
-@pytest.mark.parametrize("name", VARIANTS)
+@pytest.mark.parametrize("name", VARIANTS + ["dli_naive", "dli_fej"])
 def test_phi_matches_numerical_derivative_of_own_propagation(name):
     """Each variant's Phi is the Jacobian of the propagation in its own error coordinates
     when its linearization points are the current estimate (first estimates = current,
@@ -65,7 +68,7 @@ def test_phi_matches_numerical_derivative_of_own_propagation(name):
         return (R, p, v, x[3], x[4])
 
     def plus(x, d):
-        return (*coords.inject_imu(x[0], x[1], x[2], d), x[3] + d[9:12], x[4] + d[12:15])
+        return (*coords.inject_imu(x[0], x[1], x[2], d, R_c=x[0]), x[3] + d[9:12], x[4] + d[12:15])
 
     J = numerical_jacobian(f, x0, dim=15, plus=plus, minus=lambda y, y0: own_error(coords, y, y0))
     R1, p1, v1, Phi_w, Q_w = interval(*x0, t, gyro, accel, G, noise)
@@ -75,7 +78,7 @@ def test_phi_matches_numerical_derivative_of_own_propagation(name):
     assert err < 1e-6 * np.abs(J).max(), f"{name}: max |Phi - numerical| = {err:.3g}\n{Phi - J}"
 
 
-@pytest.mark.parametrize("name", CONSISTENT)
+@pytest.mark.parametrize("name", CONSISTENT + ["dli_fej"])
 def test_phi_maps_the_variant_basis_forward(name):
     """After an update moved the estimate (first estimate != current), Phi N_k = N_k+1 for the
     variant's own chain of linearization points; std does not."""
@@ -83,19 +86,20 @@ def test_phi_maps_the_variant_basis_forward(name):
     noise = ImuNoise(Calibration())
     variant = make_variant(name)
     R1, p1, v1, Phi_w, Q_w = interval(*x0, t, gyro, accel, G, noise)
-    first = (x0[0], x0[1] + [0.05, -0.02, 0.01], x0[2] + [0.03, 0.02, -0.04])   # before the update
+    first = (SO3.exp([0.01, -0.02, 0.03]) @ x0[0], x0[1] + [0.05, -0.02, 0.01],
+             x0[2] + [0.03, 0.02, -0.04])                                        # before the update
     truth0 = (x0[0], x0[1] - [0.02, 0.01, 0.0], x0[2] + [0.01, 0.0, 0.02])
     truth1 = (R1, p1 + [0.01, 0.02, 0.0], v1 - [0.02, 0.0, 0.01])
     ends = Ends(t[-1] - t[0], G, x0[:3], first, (R1, p1, v1), truth0, truth1)
     Phi, _ = variant.phi(Phi_w, Q_w, ends)
     fej_chain = (first, (R1, p1, v1))
     chain = {"fej": fej_chain, "fejt": fej_chain, "fej2": fej_chain, "oc": fej_chain, "ideal": (truth0, truth1),
-             "ri": (x0[:3], (R1, p1, v1))}[name]
-    N0 = variant.coords.basis(chain[0][1], chain[0][2])
-    N1 = variant.coords.basis(chain[1][1], chain[1][2])
+             "ri": (x0[:3], (R1, p1, v1)), "dli_fej": fej_chain}[name]
+    N0 = variant.coords.basis(chain[0][1], chain[0][2], R_c=chain[0][0])
+    N1 = variant.coords.basis(chain[1][1], chain[1][2], R_c=chain[1][0])
     assert np.abs(Phi @ N0 - N1).max() < 1e-12
-    if name in ("fej", "fejt", "fej2", "oc"):
-        std_phi, _ = make_variant("std").phi(Phi_w, Q_w, ends)
+    if name in ("fej", "fejt", "fej2", "oc", "dli_fej"):
+        std_phi, _ = make_variant("dli_naive" if name == "dli_fej" else "std").phi(Phi_w, Q_w, ends)
         assert np.abs(std_phi @ N0 - N1).max() > 1e-3
 
 

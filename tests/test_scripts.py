@@ -36,12 +36,15 @@ def tiny_trajectory(path, duration=8.0, rate=20.0):
 
 
 def test_published_numbers_come_from_the_data_file():
-    rows = {(r["table"], r["method"]): r for r in read_published(REPO / "data" / "dri_vins_published.csv")}
-    assert (rows["II", "fej"]["ate_ori_deg"], rows["II", "fej"]["ate_pos_m"]) == (0.389, 0.163)
-    assert (rows["II", "std"]["ate_ori_deg"], rows["II", "std"]["ate_pos_m"]) == (0.759, 0.189)
-    assert (rows["III", "fej"]["nees_ori"], rows["III", "fej"]["nees_pos"]) == (2.77, 2.59)
-    assert (rows["III", "std"]["nees_ori"], rows["III", "std"]["nees_pos"]) == (32.2, 24.7)
-    assert rows["II", "std"]["ours"] == "ekf:std" and rows["III", "fej"]["trajectory"] == "sim_rpng"
+    rows = {(r["table"], r["pixel_noise_px"], r["method"]): r
+            for r in read_published(REPO / "data" / "dri_vins_published.csv")}
+    assert len(rows) == 21
+    assert (rows["II", 1, "fej"]["ate_ori_deg"], rows["II", 1, "fej"]["ate_pos_m"]) == (0.389, 0.163)
+    assert (rows["II", 1, "std"]["ate_ori_deg"], rows["II", 1, "std"]["ate_pos_m"]) == (0.759, 0.189)
+    assert (rows["II", 3, "dri_sw"]["ate_ori_deg"], rows["II", 3, "dri_sw"]["ate_pos_m"]) == (0.860, 0.392)
+    assert (rows["III", 1, "fej"]["nees_ori"], rows["III", 1, "fej"]["nees_pos"]) == (2.774, 2.587)
+    assert (rows["III", 1, "dri_naive"]["nees_ori"], rows["III", 1, "dri_naive"]["nees_pos"]) == (37.046, 3.596)
+    assert rows["II", 1, "std"]["ours"] == "ekf:std" and rows["III", 1, "fej"]["trajectory"] == "sim_rpng"
 
 
 def test_reproduce_dri_tables_on_a_tiny_trajectory(tmp_path):
@@ -53,8 +56,9 @@ def test_reproduce_dri_tables_on_a_tiny_trajectory(tmp_path):
     assert proc.returncode == 0, proc.stderr
     text = (out / "report.md").read_text()
     assert text == proc.stdout
-    assert "gyro_random_walk=0.00019393" in text and "clones=11" in text
-    assert "What differs from the paper" in text and "40 SLAM features" in text
+    assert "gyro_random_walk=0.00019393" in text and "clones=11" in text and "slam_features=40" in text
+    assert "What differs from the paper" in text and "g = 9.8" in text and "online" in text
+    assert "(a) every 1 px ATE within +-35% of the paper's" in text and "(d) at 3 px dri_sw" in text
     assert "not registered, left out: ekf:nosuch" in text
     assert "| studytest:consistent |" in text and "| 2/2 |" in text
     # the published ATE sits in the table even where ours was not run

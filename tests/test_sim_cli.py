@@ -134,3 +134,16 @@ def test_fov_option_defaults_to_the_ocvins_45_degrees():
     # fx = (width / 2) / tan(fov / 2): the image's horizontal half-width subtends 22.5 deg
     assert np.degrees(np.arctan2(c.width / 2, c.fx)) == pytest.approx(22.5)
     assert (c.cx, c.cy) == (376.0, 240.0) and c.fx == c.fy
+
+
+def test_imu_noise_flags_go_to_the_simulation_and_the_calibration(tmp_path):
+    out = tmp_path / "sim"
+    r = run_cli("--trajectory", "circle", "--duration", "1", "--out", out, "--gyro-noise", "2e-4",
+                "--accel-noise", "3e-3", "--gyro-walk", "1.9393e-4", "--accel-walk", "4e-3")
+    assert r.returncode == 0, r.stderr
+    c = read_dataset(out).calibration
+    assert (c.gyro_noise_density, c.accel_noise_density, c.gyro_random_walk, c.accel_random_walk) == \
+        (2e-4, 3e-3, 1.9393e-4, 4e-3)
+    bad = run_cli("--trajectory", "circle", "--duration", "1", "--out", tmp_path / "b", "--gyro-walk", "-1")
+    assert bad.returncode == 2 and "--gyro-walk: expected a finite number >= 0" in bad.stderr
+    assert not (tmp_path / "b").exists()

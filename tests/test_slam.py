@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 
 GOLDEN = "tests/golden/ekf_msckf_only.npz"
 MSCKF_METHODS = ["std", "fej", "fejt", "fej2", "oc", "ri", "ideal"]
-CONSISTENT = ["ri", "dri_sw", "dri_fej", "fej", "fejt", "fej2", "oc", "ideal"]
+CONSISTENT = ["ri", "dri_sw", "dri_fej", "dli_fej", "fej", "fejt", "fej2", "oc", "ideal"]
 _CACHE = {}
 
 
@@ -120,7 +120,7 @@ def test_coupled_feature_rows_are_the_propagation_of_rho():
 @pytest.fixture(scope="module")
 def observability():
     ratios, counters = observability_ratios(dataset(duration=10.0, seed=3),
-                                            CONSISTENT + ["std", "dri_naive"], {"slam_features": 20})
+                                            CONSISTENT + ["std", "dri_naive", "dli_naive"], {"slam_features": 20})
     return ratios, counters
 
 
@@ -137,11 +137,46 @@ def test_dri_sw_changes_anchors_and_keeps_the_nullspace(observability):
     assert ratios["dri_sw"].max() < 1e-6
 
 
-@pytest.mark.parametrize("name", ["std", "dri_naive"])
+@pytest.mark.parametrize("name", ["std", "dri_naive", "dli_naive"])
 def test_estimate_dependent_feature_jacobians_see_yaw(observability, name):
     rel = observability[0][name]
     assert rel[0] > 1e-6, f"{name} yaw {rel[0]:.3g}"
-    assert rel[1:].max() < 1e-6, f"{name} translation {rel[1:]}"
+    if name != "dli_naive":       # body-frame coordinates at the current rotation move the translations too
+        assert rel[1:].max() < 1e-6, f"{name} translation {rel[1:]}"
+
+
+# ------------------------------------------------------------ left-invariant coordinates
+
+def test_left_invariant_injection_is_the_map_to_first_order():
+    """x (+) dx moves the world-frame error by M^-1 dx (M = diag(R_c^T, ...)), for R_c the current
+    rotation (dli_naive) and another one (dli_fej's first estimate)."""
+    from vins_graph.ekf.variants import LeftInvariantError
+    rng = np.random.default_rng(2)
+    coords = LeftInvariantError()
+    R, p, v = SO3.exp(rng.normal(size=3)), rng.normal(size=3), rng.normal(size=3)
+    for R_c in (R, SO3.exp(rng.normal(size=3)) @ R):
+        M = coords.imu_map(p, v, R_c=R_c)
+        d = 1e-6 * rng.normal(size=15)
+        R1, p1, v1 = coords.inject_imu(R, p, v, d, R_c=R_c)
+        world = np.r_[SO3.log(R1 @ R.T), p1 - p, v1 - v]
+        assert np.allclose(world, (np.linalg.inv(M) @ d)[:9], rtol=0, atol=1e-11)     # second order: |d|^2
+        Rc1, pc1 = coords.inject_clone(R, p, d[:6], R_c=R_c)
+        assert np.allclose(np.r_[SO3.log(Rc1 @ R.T), pc1 - p], np.r_[R_c @ d[:3], R_c @ d[3:6]], rtol=0,
+                           atol=1e-11)
+
+
+def test_dli_fej_is_fej_in_first_estimate_body_frames():
+    """A linear change of error coordinates: to first order the same filter.  Measured on this run:
+    0.9 mm apart as MSCKFs; with 10 SLAM features 1.5 cm apart (the gates' decisions differ) at ATE
+    0.037 and 0.039 m."""
+    from vins_graph.eval.evaluate import evaluate
+    ds = dataset(duration=6.0, seed=6)
+    a = run_method("ekf:fej", ds, RunConfig(init="draw")).estimate
+    b = run_method("ekf:dli_fej", ds, RunConfig(init="draw")).estimate
+    assert np.abs(a.p_GI - b.p_GI).max() < 2e-3
+    a = evaluate(run_method("ekf:fej", ds, slam(L=10)).estimate, ds.groundtruth).ate_m
+    b = evaluate(run_method("ekf:dli_fej", ds, slam(L=10)).estimate, ds.groundtruth).ate_m
+    assert abs(a - b) < 0.1 * a, (a, b)
 
 
 # ------------------------------------------------------------ anchor change
@@ -194,13 +229,13 @@ def test_slam_heading_invariance(yaw_inflation, name):
     assert yaw_inflation[name] < 1e-6, f"{name}: {yaw_inflation[name]:.3g} m"
 
 
-@pytest.mark.parametrize("name", ["std", "dri_naive", *CONSISTENT])
+@pytest.mark.parametrize("name", ["std", "dri_naive", "dli_naive", *CONSISTENT])
 def test_slam_yaw_sigma_never_shrinks_for_consistent_variants(name):
     est = run_method(f"ekf:{name}", dataset(duration=20.0, seed=1),
                      RunConfig(init="draw", init_yaw_sigma_deg=10.0, options={"slam_features": 20})).estimate
     sigma = np.sqrt(est.cov[:, 2, 2])
     ratio = sigma.min() / sigma[0]
-    if name in ("std", "dri_naive"):
+    if name in ("std", "dri_naive", "dli_naive"):
         assert ratio < 0.9, f"{name} keeps its yaw sigma (min/initial {ratio:.4f})"
     else:
         assert ratio > 1 - 1e-9, f"{name}: yaw sigma fell to {ratio:.6f} of its initial value"

@@ -1,5 +1,6 @@
 """vins-graph simulate: write a simulated dataset folder."""
 import argparse
+import math
 
 
 def add_parser(sub):
@@ -56,7 +57,25 @@ def add_parser(sub):
                      help="initial gyro bias, rad/s (default: 1e-3 -1.5e-3 0.8e-3)")
     imu.add_argument("--ba0", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                      help="initial accelerometer bias, m/s^2 (default: 1e-2 -2e-2 1.5e-2)")
+    imu.add_argument("--gyro-noise", type=_positive, default=None, metavar="D",
+                     help="gyro white noise density, rad/s/sqrt(Hz) (default: 1.6968e-4)")
+    imu.add_argument("--accel-noise", type=_positive, default=None, metavar="D",
+                     help="accelerometer white noise density, m/s^2/sqrt(Hz) (default: 2.0e-3)")
+    imu.add_argument("--gyro-walk", type=_positive, default=None, metavar="D",
+                     help="gyro bias random walk, rad/s^2/sqrt(Hz) (default: 1.9393e-5)")
+    imu.add_argument("--accel-walk", type=_positive, default=None, metavar="D",
+                     help="accelerometer bias random walk, m/s^3/sqrt(Hz) (default: 3.0e-3)")
     return p
+
+
+def _positive(text):
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (value >= 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text}")
+    return value
 
 
 def _duration(text):
@@ -89,6 +108,11 @@ def config_from_args(args):
         kw["bg0"] = tuple(args.bg0)
     if args.ba0 is not None:
         kw["ba0"] = tuple(args.ba0)
+    # continuous-time densities, written to the calibration the estimators read
+    for flag, name in (("gyro_noise", "gyro_noise_density"), ("accel_noise", "accel_noise_density"),
+                       ("gyro_walk", "gyro_random_walk"), ("accel_walk", "accel_random_walk")):
+        if getattr(args, flag) is not None:
+            kw[name] = getattr(args, flag)
     return SimConfig(
         trajectory=args.trajectory, duration=args.duration, seed=args.seed, imu_rate_hz=args.imu_rate,
         camera_rate_hz=args.camera_rate, pixel_noise_px=args.pixel_noise, pixel_noise=not args.noise_free,

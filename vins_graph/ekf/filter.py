@@ -466,7 +466,7 @@ class MsckfFilter:
         H_th, H_p, H_f = observation_blocks(R_lin, p_lin, p_f_lin, self.calib.T_IC)
         p_first = np.stack([c.p_first for c in self.clones])[obs_slot]
         H_th, H_p, H_f = self.variant.correct_H(H_th, H_p, H_f, p_first, p_f_lin, p_lin)
-        H_th, H_p = self.coords.H_blocks(H_th, H_p, p_cur)
+        H_th, H_p = self.coords.H_blocks(H_th, H_p, p_cur, R_c=self._clone_coord_rotations()[obs_slot])
         w = 1.0 / self.sigma_n
         H_x = np.concatenate([H_th, H_p], axis=2) * w[None, :, None]
         H_f = H_f * w[None, :, None]
@@ -536,13 +536,14 @@ class MsckfFilter:
         return K @ res, 0.5 * (P + P.T)
 
     def _inject(self, dx):
-        self.R, self.p, self.v = self.coords.inject_imu(self.R, self.p, self.v, dx[:15])
+        self.R, self.p, self.v = self.coords.inject_imu(self.R, self.p, self.v, dx[:15], R_c=self._coord_rotation())
         self.bg = self.bg + dx[9:12]
         self.ba = self.ba + dx[12:15]
         if self.slam:
             self.slam.inject(dx)      # before the clones move: an anchored feature's theta is its clone's
         for i, c in enumerate(self.clones):
-            c.R, c.p = self.coords.inject_clone(c.R, c.p, dx[15 + 6 * i:21 + 6 * i])
+            c.R, c.p = self.coords.inject_clone(c.R, c.p, dx[15 + 6 * i:21 + 6 * i],
+                                                R_c=self.variant.coord_rotation(c.R, c.R_first))
 
     def _kalman(self, H, res, counter="updates"):
         dx, self.P = self._gain(H, res)
@@ -586,7 +587,7 @@ class MsckfFilter:
 
     def pose_covariance(self):
         """6x6 (theta, dp) covariance of the IMU pose in the file convention."""
-        M = self.coords.imu_map(self.p, self.v)[0:6, 0:6]
+        M = self.coords.imu_map(self.p, self.v, R_c=self._coord_rotation())[0:6, 0:6]
         Minv = np.linalg.inv(M)
         return Minv @ self.P[0:6, 0:6] @ Minv.T
 
@@ -618,10 +619,19 @@ class MsckfFilter:
         w = (gyro_mean - self.bg) * T
         Phi_w = np.eye(15)
         Phi_w[TH, BG] = -self.R @ SO3.Jr(w) * T
-        M = self.coords.imu_map(self.p, self.v)
-        return self.R @ SO3.exp(w), M @ Phi_w @ np.linalg.inv(M)
+        R = self.R @ SO3.exp(w)
+        M0 = self.coords.imu_map(self.p, self.v, R_c=self._coord_rotation())
+        M1 = self.coords.imu_map(self.p, self.v, R_c=self._coord_rotation(R))
+        return R, M1 @ Phi_w @ np.linalg.inv(M0)
 
-    def _static_noise(self, T):
+    def _coord_rotation(self, R=None):
+        """The rotation of the IMU state's body-frame error coordinates (left-invariant variants)."""
+        return self.variant.coord_rotation(self.R if R is None else R, self.first[0])
+
+    def _clone_coord_rotations(self):
+        return np.stack([self.variant.coord_rotation(c.R, c.R_first) for c in self.clones])
+
+    def _static_noise(self, T, R):
         """Process noise of a static interval T, in this variant's coordinates of the IMU state.
 
         What propagation adds over T where the body turns by the gyro alone: the gyro's white
@@ -632,7 +642,7 @@ class MsckfFilter:
         Q[TH, TH] = self.noise.sg2 * T * I3
         Q[BG, BG] = self.noise.sbg2 * T * I3
         Q[BA, BA] = self.noise.sba2 * T * I3
-        M = self.coords.imu_map(self.p, self.v)
+        M = self.coords.imu_map(self.p, self.v, R_c=self._coord_rotation(R))
         return M @ Q @ M.T
 
     def _zero_velocity(self, t, ids, uv):
@@ -645,7 +655,7 @@ class MsckfFilter:
         ts, gyro, accel = self.imu.segment(self.t, t)
         T, g_mean, a_mean = zupt.interval_means(ts, gyro, accel)
         R, Phi = self._static_rotation(T, g_mean)
-        Q_static = self._static_noise(T)
+        Q_static = self._static_noise(T, R)
         P = self._propagate_covariance(self.P.copy(), Phi, Q_static, record=False)
         r = zupt.residual(R, self.v, self.bg, self.ba, g_mean, a_mean, self.gravity)
         truth = self.truth.state(self.t_chain) if self.truth else None
@@ -653,7 +663,7 @@ class MsckfFilter:
         H_w = np.zeros((zupt.ROWS, len(P)))
         H_w[:, :15] = zupt.jacobian_world(R_lin, v_lin, self.gravity)
         H = H_w.copy()
-        H[:, :15] = H_w[:, :15] @ np.linalg.inv(self.coords.imu_map(self.p, self.v))
+        H[:, :15] = H_w[:, :15] @ np.linalg.inv(self.coords.imu_map(self.p, self.v, R_c=self._coord_rotation(R)))
         var = zupt.noise_variances(self.calib, T, self.zupt.opts)
         if not self.zupt.imu_static(r, H, P, var):
             return False

@@ -72,25 +72,29 @@ from .imu import P, TH, V, theta_column
 # ------------------------------------------------------------ coordinates
 
 class WorldError:
-    """(theta, p, v, bg, ba) with R_true = Exp(theta) R, additive p, v, biases."""
+    """(theta, p, v, bg, ba) with R_true = Exp(theta) R, additive p, v, biases.
+
+    ``R_c`` arguments: the rotation that defines body-frame (left-invariant) coordinates;
+    world-frame and right-invariant errors do not use it.
+    """
     name = "world"
 
     @staticmethod
-    def imu_map(p, v):
+    def imu_map(p, v, R_c=None):
         """d(own)/d(world) for an IMU state (15x15)."""
         return np.eye(15)
 
-    def inject_imu(self, R, p, v, dx):
+    def inject_imu(self, R, p, v, dx, R_c=None):
         return SO3.exp(dx[TH]) @ R, p + dx[P], v + dx[V]
 
-    def inject_clone(self, R, p, dx):
+    def inject_clone(self, R, p, dx, R_c=None):
         return SO3.exp(dx[0:3]) @ R, p + dx[3:6]
 
-    def H_blocks(self, H_th, H_p, p_clone):
+    def H_blocks(self, H_th, H_p, p_clone, R_c=None):
         """World-frame clone blocks (m, 2, 3) -> this error's blocks, clones at p_clone (m, 3)."""
         return H_th, H_p
 
-    def basis(self, p, v, up=UP_G):
+    def basis(self, p, v, up=UP_G, R_c=None):
         """The four unobservable directions of one IMU state (15x4: yaw, x, y, z)."""
         N = np.zeros((15, 4))
         N[:, 0] = yaw_direction(p, v, up)
@@ -104,30 +108,61 @@ class RightInvariantError(WorldError):
     name = "right-invariant"
 
     @staticmethod
-    def imu_map(p, v):
+    def imu_map(p, v, R_c=None):
         M = np.eye(15)
         M[P, TH] = SO3.hat(p)
         M[V, TH] = SO3.hat(v)
         return M
 
-    def inject_imu(self, R, p, v, dx):
+    def inject_imu(self, R, p, v, dx, R_c=None):
         E = SO3.exp(dx[TH])
         J = SO3.Jl(dx[TH])
         return E @ R, E @ p + J @ dx[P], E @ v + J @ dx[V]
 
-    def inject_clone(self, R, p, dx):
+    def inject_clone(self, R, p, dx, R_c=None):
         T = SE3.exp(dx[0:6])
         return T[:3, :3] @ R, T[:3, :3] @ p + T[:3, 3]
 
-    def H_blocks(self, H_th, H_p, p_clone):
+    def H_blocks(self, H_th, H_p, p_clone, R_c=None):
         # H_w [theta; dp] with dp = rho - [p]x theta
         return H_th - H_p @ SO3.hat_batch(p_clone), H_p
 
-    def basis(self, p, v, up=UP_G):
+    def basis(self, p, v, up=UP_G, R_c=None):
         N = np.zeros((15, 4))
         N[TH, 0] = up
         N[P, 1:4] = np.eye(3)
         return N
+
+
+class LeftInvariantError(WorldError):
+    """(theta, rho, nu, bg, ba): X_true = X Exp(xi) on SE_2(3), clones T_true = T Exp(xi) on SE(3).
+
+    To first order the errors are the world-frame ones seen in the body frame of ``R_c``:
+    ``theta_w = R_c theta``, ``dp = R_c rho``, ``dv = R_c nu`` (biases additive), so the map is
+    ``M = diag(R_c^T, R_c^T, R_c^T, I, I)``.  The yaw direction ``(R_c^T g, R_c^T g x p, R_c^T g x v)``
+    depends on the estimate (through R_c, p, v): a left-invariant filter keeps it unobservable only
+    if every Jacobian, and ``R_c`` itself, is taken at first estimates (``dli_fej``).
+    """
+    name = "left-invariant"
+
+    @staticmethod
+    def imu_map(p, v, R_c=None):
+        M = np.eye(15)
+        M[TH, TH] = M[P, P] = M[V, V] = R_c.T
+        return M
+
+    def inject_imu(self, R, p, v, dx, R_c=None):
+        J = R_c @ SO3.Jl(dx[TH])
+        return SO3.exp(R_c @ dx[TH]) @ R, p + J @ dx[P], v + J @ dx[V]
+
+    def inject_clone(self, R, p, dx, R_c=None):
+        return SO3.exp(R_c @ dx[0:3]) @ R, p + R_c @ SO3.Jl(dx[0:3]) @ dx[3:6]
+
+    def H_blocks(self, H_th, H_p, p_clone, R_c=None):
+        return H_th @ R_c, H_p @ R_c
+
+    def basis(self, p, v, up=UP_G, R_c=None):
+        return self.imu_map(p, v, R_c) @ WorldError.basis(self, p, v, up)
 
 
 
@@ -232,6 +267,10 @@ class Std:
         """(R_c, p_c, p_f) at which a SLAM feature's observation Jacobian is taken."""
         return clone.R, clone.p, feature.p
 
+    def coord_rotation(self, current, first):
+        """The rotation that defines body-frame error coordinates (left-invariant errors only)."""
+        return current
+
     def correct_H_slam(self, H_th, H_p, H_f, p_N, p_f_N, p_lin, p_f_lin):
         """Last correction of a SLAM observation's world-frame (m, 2, 3) blocks.
 
@@ -258,11 +297,11 @@ class Std:
 
     def start_basis(self, first, truth):
         """Unobservable basis of the initial IMU state in this variant's chain."""
-        return self.coords.basis(first[1], first[2])
+        return self.coords.basis(first[1], first[2], R_c=first[0])
 
     def initial_covariance(self, init, truth):
         """P0 (world-frame error) mapped into this variant's error coordinates."""
-        M = self.coords.imu_map(init.p_GI, init.v_GI)
+        M = self.coords.imu_map(init.p_GI, init.v_GI, R_c=init.R_GI)
         return M @ init.P0 @ M.T
 
 
@@ -370,7 +409,7 @@ class Ideal(Std):
         return self.feature_coords.basis(p_f_true if np.isfinite(p_f_true).all() else p_f_first)
 
     def start_basis(self, first, truth):
-        return self.coords.basis(truth.initial[1], truth.initial[2])
+        return self.coords.basis(truth.initial[1], truth.initial[2], R_c=truth.initial[0])
 
     def initial_covariance(self, init, truth):
         # P0 = P_base + s^2 n n^T with P_base diagonal and n the yaw direction at the initial estimate
@@ -465,7 +504,45 @@ class DriSw(DriNaive):
     feature_coords = AnchoredFeature()
 
 
-VARIANTS = {cls.name: cls for cls in (Std, Fej, FejT, Fej2, Oc, Ri, Ideal, DriNaive, DriFej, DriSw)}
+class DliNaive(Std):
+    """Left-invariant IMU state and clones (X_true = X Exp(xi)), additive features, Jacobians at the
+    current estimates: the left-invariant counterpart of ``dri_naive`` (DRI Sec. VI, ref. [33])."""
+    name = "dli_naive"
+    coords = LeftInvariantError()
+    needs_slam_features = True
+
+    def phi(self, Phi_w, Q_w, ends):
+        M0 = self.coords.imu_map(None, None, R_c=self.coord_rotation(ends.start[0], ends.first[0]))
+        M1 = self.coords.imu_map(None, None, R_c=ends.end[0])
+        return M1 @ Phi_w @ M0.T, M1 @ Q_w @ M1.T          # M is orthogonal
+
+
+class DliFej(Fej):
+    """``dli_naive`` with first estimates everywhere: fej's Jacobians (Phi's theta column, the clones'
+    and the features' H) and the body-frame coordinates themselves at first-estimate rotations.
+
+    With ``M_k = diag(R_k^T, ...)`` at the propagated (first) rotation, the chain
+    ``M_k+1 Phi_fej M_k^-1`` telescopes, so ``Phi N_k = N_k+1`` with ``N_k = M_k N_w(first_k)`` and
+    ``H N = H_w,fej N_w = 0``: the nullspace is fej's, seen in first-estimate body frames.  Taking M at
+    the updated rotation instead would insert ``diag(R_post R_prop^T, ...)`` between two intervals, a
+    small rotation of the world-frame yaw direction that is not about gravity, and lose it.
+    """
+    name = "dli_fej"
+    coords = LeftInvariantError()
+    needs_slam_features = True
+
+    def coord_rotation(self, current, first):
+        return first
+
+    def phi(self, Phi_w, Q_w, ends):
+        Phi, Q = Fej.phi(self, Phi_w, Q_w, ends)
+        M0 = self.coords.imu_map(None, None, R_c=ends.first[0])
+        M1 = self.coords.imu_map(None, None, R_c=ends.end[0])
+        return M1 @ Phi @ M0.T, M1 @ Q @ M1.T
+
+
+VARIANTS = {cls.name: cls for cls in (Std, Fej, FejT, Fej2, Oc, Ri, Ideal, DriNaive, DriFej, DriSw, DliNaive,
+                                      DliFej)}
 
 
 def make_variant(name):
