@@ -9,7 +9,6 @@ tables and plots, and ``report.md``.
 
     python scripts/reproduce_ocvins_fig.py --out ocvins_out [--runs 30] [--duration 120] [--jobs 2]
 """
-import argparse
 import sys
 from pathlib import Path
 
@@ -24,20 +23,9 @@ SETUP = dict(trajectory="circle", pixel_noise_px=1.0, max_features=50, fov_deg=4
 
 
 def parse_args(argv=None):
-    from vins_graph.cli.montecarlo import parse_methods
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--out", default="ocvins_out", help="output folder")
-    p.add_argument("--runs", type=int, default=30, help="runs (the thesis: 30)")
-    p.add_argument("--duration", type=float, default=120.0, metavar="S", help="seconds per run")
-    p.add_argument("--methods", default=",".join(METHODS), type=parse_methods)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--jobs", type=int, default=1)
-    p.add_argument("--scheduler", default=None, help="dask.distributed scheduler address")
-    p.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
-                   help="import MODULE first (registers extra estimator families)")
-    p.add_argument("--quiet", action="store_true")
-    return p.parse_args(argv)
+    from vins_graph.study.reproduce import reproduction_parser
+    return reproduction_parser(__doc__.split("\n\n")[0], out="ocvins_out", runs=(30, 30), duration=120.0,
+                               methods=METHODS).parse_args(argv)
 
 
 def run(args):

@@ -7,14 +7,13 @@ feature of the state, no MSCKF update) with the std, oc and ideal variants
 20 runs of the built-in ``circle`` (radius 5 m, 0.6 m/s) inside the cylinder
 wall of the ``structure`` scene (radius 6 m, height 2 m), 45 deg field of view,
 1 px pixel noise.  The thesis gives neither the run length nor the map size:
-300 s, and the report states the map size (about 400 points on the wall, 50
-tracked per image).  Writes ``fig_3_2.png`` (NEES and RMSE over time),
+300 s, and the report states the map size (the wall points seen, and the
+tracks they give; 50 tracked per image).  Writes ``fig_3_2.png`` (NEES and RMSE over time),
 ``yaw_100s.png`` (one run's yaw error and 3-sigma bounds over its first 100 s),
 the study's tables and plots, and ``report.md``.
 
     python scripts/reproduce_ocvslam_sim1.py --out ocvslam_out [--runs 20] [--duration 300] [--jobs 2]
 """
-import argparse
 import sys
 from pathlib import Path
 
@@ -30,42 +29,34 @@ OPTIONS = {"ekf.msckf": False}
 
 
 def parse_args(argv=None):
-    from vins_graph.cli.montecarlo import parse_methods
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--out", default="ocvslam_out", help="output folder")
-    p.add_argument("--runs", type=int, default=20, help="runs (the thesis: 20)")
-    p.add_argument("--duration", type=float, default=300.0, metavar="S", help="seconds per run")
-    p.add_argument("--methods", default=",".join(METHODS), type=parse_methods)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--jobs", type=int, default=1)
-    p.add_argument("--scheduler", default=None, help="dask.distributed scheduler address")
-    p.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
-                   help="import MODULE first (registers extra estimator families)")
-    p.add_argument("--quiet", action="store_true")
-    return p.parse_args(argv)
+    from vins_graph.study.reproduce import reproduction_parser
+    return reproduction_parser(__doc__.split("\n\n")[0], out="ocvslam_out", runs=(20, 20), duration=300.0,
+                               methods=METHODS).parse_args(argv)
 
 
 def map_size(args):
-    """Points of the first run's map."""
+    """(map points seen, tracks) of the first run's scene: a point that leaves the view and comes
+    back starts a new track."""
+    import numpy as np
     from vins_graph.sim import SimConfig, simulate
     cfg = dict(SETUP)
     sim = SimConfig(trajectory=cfg.pop("trajectory"), duration=args.duration, seed=args.seed,
                     **cfg.pop("sim_options"), **cfg)
-    ds = simulate(sim)
-    return len(ds.landmarks["id"])
+    lm = simulate(sim).landmarks
+    return len(np.unique(lm["point"])), len(lm["id"])
 
 
 def run(args):
     from vins_graph.study.reproduce import reproduce
-    n_map = map_size(args)
+    n_map, n_tracks = map_size(args)
     return reproduce(args, SETUP, options=OPTIONS, title="OC-V-SLAM simulation (Hesch, Sec. 3.7.1)",
                      figure="fig_3_2.png", yaw_figure="yaw_100s.png", yaw_seconds=100.0,
                      figure_title="EKF V-SLAM, {runs} runs: circle r = 5 m, 0.6 m/s, cylinder wall r = 6 m, "
                                   "45 deg FoV, 1 px",
                      heading="OC-V-SLAM simulation (Fig. 3.2), reproduced",
-                     notes=f"Map: {n_map} points on the cylinder wall (the first run's scene), 50 tracked "
-                           "per image; a track enters the state "
+                     notes=f"Map: {n_map} points on the cylinder wall seen in the first run ({n_tracks} "
+                           "tracks: a point that comes back into view starts a new one), 50 tracked per "
+                           "image; a track enters the state "
                            "once it spans the 11-clone window and leaves it when it ends. "
                            "Figures: fig_3_2.png (NEES and RMSE over time, as the thesis' Fig. 3.2) and "
                            "yaw_100s.png (one run's yaw error and 3-sigma bounds, first 100 s).")

@@ -82,6 +82,8 @@ STEPS = [
     ("bench_smoother:euroc", "smoother timing on EuRoC V1_01 at the defaults, with gtsam:isam2 (issue 15)",
      ["--data", "euroc"]),
     ("bench_frontend", "feature-tracking front-end benchmark (issue 6)", ["--json", "{dir}/bench_frontend.json"]),
+    ("ekf_heading_invariance", "EKF heading invariance and yaw sigma with 20 SLAM features, 60 s (issue 16)",
+     ["--set", "slam_features=20", "--jobs", "{jobs}", "--json", "{dir}/heading.json"]),
     ("bench_slam_propagation", "SLAM-feature covariance propagation per camera interval: O(l) for the "
      "decoupled errors, O(l^2) for ri (issue 16)", ["--json"]),
 ]

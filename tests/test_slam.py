@@ -396,3 +396,14 @@ def test_montecarlo_runs_a_method_with_slam_features(tmp_path):
                  "--duration", "3", "--out", str(out), "--no-plots", "--jobs", "0"]) == 0
     assert (out / "run_000" / "ekf-dri_sw[slam_features=10]" / "metrics.json").is_file()
     assert "ekf:dri_sw[slam_features=10]" in (out / "summary.md").read_text()
+
+
+def test_heading_invariance_script_reports_every_variant(tmp_path, capsys):
+    import json
+    from helpers_scripts import load_script
+    script = load_script("ekf_heading_invariance")
+    assert script.main(["--variants", "ri,std", "--duration", "4", "--set", "slam_features=5",
+                        "--json", str(tmp_path / "h.json")]) == 0
+    rows = {r["variant"]: r for r in json.loads((tmp_path / "h.json").read_text())["rows"]}
+    assert rows["ri"]["max_position_difference_m"] < 1e-6 < rows["std"]["max_position_difference_m"]
+    assert "slam_features=5" in capsys.readouterr().out

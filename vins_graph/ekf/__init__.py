@@ -1,4 +1,7 @@
-"""Reference MSCKF EKF with the std, fej, fejt, fej2, oc, ri and ideal linearization variants.
+"""Reference MSCKF EKF, optionally with SLAM features, and its linearization variants.
+
+Variants: std, fej, fejt, fej2, oc, ri, ideal, and for SLAM features the decoupled
+invariant family dri_naive, dri_fej, dri_sw, dli_naive, dli_fej.
 
 ``ekf:VARIANT`` runs :class:`~vins_graph.ekf.filter.MsckfFilter` with the
 strategy object of :mod:`vins_graph.ekf.variants`; options are documented in

@@ -14,6 +14,13 @@ when a frame falls between two):
 4. marginalize the oldest clone when the window holds more than ``clones``;
 5. write one estimate row (after the update).
 
+With SLAM features (``slam_features``, ``msckf``; :mod:`vins_graph.ekf.slam`) the
+state ends with 3 rows per feature, after the clones.  Step 3 then gives the
+tracks that span the window free slots first (the rest are MSCKF features as
+above), marginalizes the features no longer seen, updates with the ones seen in
+this frame and initializes the new ones; before the oldest clone goes, the
+features anchored to it are re-anchored (``dri_sw``).
+
 Options (``RunConfig.options``)
     clones            window length (default 11)
     max_imu_gap_s     an IMU gap longer than this stops the run (default 0.05 s); shorter
@@ -166,10 +173,11 @@ class Truth:
 class ObservabilityRecorder:
     """Builds the observability matrix from the filter's own Phi and H.
 
-    ``T`` maps the initial IMU error state to the current full error state
-    through every propagation, clone augmentation and marginalization; each
-    update contributes the rows ``H T``.  ``O N0 = 0`` for a variant whose
-    chain keeps the unobservable directions ``N0``.
+    ``T`` maps the initial IMU error state, and each SLAM feature's error at its
+    initialization, to the current full error state through every propagation,
+    clone augmentation, re-anchoring and marginalization; each update contributes
+    the rows ``H T``.  ``O N = 0`` for a variant whose chain keeps the unobservable
+    directions ``N`` (:meth:`basis`).
     """
 
     def __init__(self):
@@ -177,10 +185,8 @@ class ObservabilityRecorder:
         self.rows = []
         self.feature_bases = []       # (3, 4) unobservable block of each SLAM feature, at its initialization
 
-    def propagate(self, Phi):
-        self.T[:15] = Phi @ self.T[:15]
-
     def transform(self, J):
+        """A linear map of the error state (propagation, re-anchoring): T <- J T."""
         self.T = J @ self.T
 
     def clone(self, at=None):
@@ -213,8 +219,7 @@ class ObservabilityRecorder:
 
     @property
     def matrix(self):
-        d = self.T.shape[1]
-        return np.vstack([np.pad(r, ((0, 0), (0, d - r.shape[1]))) for r in self.rows]) if self.rows else np.zeros((0, d))
+        return np.vstack(self.rows) if self.rows else np.zeros((0, self.T.shape[1]))
 
 
 class MsckfFilter:

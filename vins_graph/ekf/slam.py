@@ -99,11 +99,12 @@ class SlamMap:
 
     # ------------------------------------------------------------ observation model
 
-    def _rows(self, obs, feats, p_f_cur, p_f_first, p_f_lin_override=None):
-        """World Jacobians at the variant's points, mapped into its coordinates.
+    def _rows(self, obs, feats, p_f_cur, p_f_first):
+        """Whitened Jacobians of observations at the variant's points, in its coordinates.
 
-        ``obs``: list of (clone slot, feature index into ``feats``); returns per observation
-        (H_clone (2, 6), H_feat (2, 3), H_theta_extra (2, 3) or None) and the clones' slots.
+        ``obs``: list of (clone slot, index into ``feats``).  Returns (m, 2, 6) clone blocks,
+        (m, 2, 3) feature blocks and the (m, 2, 3) block ``-H_f [p_f]x`` that goes to the rotation
+        the feature's error shares (the IMU's or its anchor's), if its coordinates have one.
         """
         f, var = self.f, self.f.variant
         slots = np.array([s for s, _ in obs])
@@ -111,7 +112,7 @@ class SlamMap:
         pts = [var.slam_point(f.clones[s], feats[k], feats[k].p_true) for s, k in obs]
         R_lin = np.stack([a for a, _, _ in pts])
         p_lin = np.stack([b for _, b, _ in pts])
-        pf_lin = np.stack([c for _, _, c in pts]) if p_f_lin_override is None else p_f_lin_override[fi]
+        pf_lin = np.stack([c for _, _, c in pts])
         H_th, H_p, H_f = observation_blocks(R_lin, p_lin, pf_lin, f.calib.T_IC)
         p_N = np.stack([f.clones[s].p_first for s in slots])
         H_th, H_p, H_f = var.correct_H_slam(H_th, H_p, H_f, p_N, p_f_first[fi], p_lin, pf_lin)
@@ -195,7 +196,6 @@ class SlamMap:
 
     def initialize(self, tracks):
         """Delayed initialization of tracks (fid, observations) into free slots; returns the ids taken."""
-        f = self.f
         taken = []
         for fid, obs_list in tracks:
             if self.free() <= 0:

@@ -1,8 +1,12 @@
 """The EKF variants: where the Jacobians are evaluated and in which error coordinates.
 
-One filter (:mod:`vins_graph.ekf.filter`) asks its variant four questions:
+One filter (:mod:`vins_graph.ekf.filter`) asks its variant these questions:
 
-* ``coords``: the error coordinates (world-frame, or right-invariant for ``ri``);
+* ``coords``: the error coordinates (world-frame, right-invariant, left-invariant),
+  and ``coord_rotation`` for the left-invariant ones: at which rotation the body
+  frame is taken;
+* ``feature_coords``, ``slam_point``, ``correct_H_slam``, ``feature_basis``: the same
+  for SLAM features (:mod:`vins_graph.ekf.slam`);
 * ``phi(Phi_w, Q_w, ends)``: the interval's transition and noise in those
   coordinates, given the propagation's own Jacobian ``Phi_w`` (world-frame
   error, at the current estimate) and the states at the interval's ends;
@@ -52,6 +56,15 @@ Variants
            ``w = 0`` and then ``H_f = -H_p``, so ``H N = 0``.
     ri     Right-invariant error; Jacobians at the current estimates.  Its
            unobservable subspace does not depend on the estimate.
+    dri_naive, dri_fej, dri_sw
+           Yang et al. (2022): ri's IMU state and clones with SLAM features
+           additive (naive), additive with every p_f term of H at the feature's
+           first estimate (fej), or anchored to a clone (sw, re-anchored before
+           the clone leaves).  Without SLAM features each is ri.
+    dli_naive, dli_fej
+           Left-invariant IMU state and clones (body-frame errors), additive
+           features; at the current estimates, or fej with the body frames at the
+           first-estimate rotations (:class:`DliFej`).
     ideal  Jacobians at the ground truth (benchmark only; needs ground truth).
            Phi's theta column is written from the true states at the two ends;
            the bias columns stay at the current estimate (they never touch

@@ -5,6 +5,24 @@ import time
 from pathlib import Path
 
 
+def reproduction_parser(description, *, out, runs, duration, methods):
+    """The arguments every reproduction script takes; ``runs`` is (default, the thesis' count)."""
+    import argparse
+    from ..cli.montecarlo import parse_methods
+    p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--out", default=out, help="output folder")
+    p.add_argument("--runs", type=int, default=runs[0], help=f"runs (the thesis: {runs[1]})")
+    p.add_argument("--duration", type=float, default=duration, metavar="S", help="seconds per run")
+    p.add_argument("--methods", default=",".join(methods), type=parse_methods)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--jobs", type=int, default=1)
+    p.add_argument("--scheduler", default=None, help="dask.distributed scheduler address")
+    p.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
+                   help="import MODULE first (registers extra estimator families)")
+    p.add_argument("--quiet", action="store_true")
+    return p
+
+
 def reproduce(args, setup, *, title, figure, figure_title, heading, notes, options=None, yaw_figure=None,
               yaw_seconds=None):
     """Run the study of ``setup`` (StudyConfig fields) for ``args`` (out, runs, duration, methods, seed,
