@@ -64,7 +64,8 @@ def add_parser(sub):
                     "summary.csv, summary.md and plots. Re-running the same command resumes: finished "
                     "(run, method) pairs are skipped.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--methods", required=True, help="comma-separated family:variant list, e.g. ekf:std,ekf:fej")
+    p.add_argument("--methods", required=True, help="comma-separated family:variant list, e.g. ekf:std,ekf:fej; options of one method go in "
+                        "brackets: 'ekf:fej,ekf:dri_sw[slam_features=40]'")
     p.add_argument("--out", required=True, metavar="DIR", help="study folder")
     p.add_argument("--no-plots", action="store_true", help="tables only")
     add_study_args(p)

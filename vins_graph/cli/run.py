@@ -11,7 +11,8 @@ def add_parser(sub):
                     "dataset folder, an ASL folder or a built-in dataset (euroc-v1-01-30s).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--data", required=True, help="dataset folder, ASL folder (mav0) or built-in name")
-    p.add_argument("--method", required=True, help="family:variant, e.g. ekf:fej or smoother:invariant (an unknown name lists the available ones)")
+    p.add_argument("--method", required=True, help="family:variant, e.g. ekf:fej or smoother:invariant, with options of its own in brackets, "
+                        "e.g. 'ekf:dri_sw[slam_features=40]' (an unknown name lists the available ones)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="estimator option, repeatable (e.g. lag_s=1.5, clones=11, max_iterations=3)")
