@@ -3,6 +3,17 @@ import numpy as np
 
 from vins_graph.ekf import MsckfFilter, ObservabilityRecorder, make_variant
 from vins_graph.estimators import RunConfig
+from vins_graph.sim import SimConfig, simulate
+
+_CACHE = {}
+
+
+def circle_dataset(duration=10.0, seed=3, **kw):
+    """A simulated circle, made once per (duration, seed, options) for the whole test session."""
+    key = (duration, seed, tuple(sorted(kw.items())))
+    if key not in _CACHE:
+        _CACHE[key] = simulate(SimConfig(trajectory="circle", duration=duration, seed=seed, **kw))
+    return _CACHE[key]
 
 
 def observability_ratios(ds, variants, options=None):

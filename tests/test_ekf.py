@@ -1,7 +1,7 @@
 """The MSCKF EKF: Jacobians, covariance mapping, observability, invariance, bad input."""
 import numpy as np
 import pytest
-from helpers_ekf import observability_ratios
+from helpers_ekf import circle_dataset as make_dataset, observability_ratios
 from helpers_scripts import load_script
 
 from vins_graph.ekf import MsckfFilter, ObservabilityRecorder, make_variant
@@ -18,14 +18,6 @@ from scipy.spatial.transform import Rotation
 VARIANTS = ["std", "fej", "fejt", "fej2", "oc", "ri", "ideal"]
 CONSISTENT = ["fej", "fejt", "fej2", "oc", "ri", "ideal"]
 G = np.array([0.0, 0.0, -9.81])
-_CACHE = {}
-
-
-def make_dataset(duration=10.0, seed=3, **kw):
-    key = (duration, seed, tuple(sorted(kw.items())))
-    if key not in _CACHE:
-        _CACHE[key] = simulate(SimConfig(trajectory="circle", duration=duration, seed=seed, **kw))
-    return _CACHE[key]
 
 
 # ------------------------------------------------------------ propagation

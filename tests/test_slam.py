@@ -1,7 +1,7 @@
 """SLAM features in the EKF state: the MSCKF unchanged at L = 0, propagation, observability, anchors, invariance."""
 import numpy as np
 import pytest
-from helpers_ekf import observability_ratios
+from helpers_ekf import circle_dataset as dataset, observability_ratios
 
 from vins_graph.ekf import MsckfFilter, make_variant
 from vins_graph.ekf.imu import ImuNoise, interval
@@ -16,14 +16,6 @@ from scipy.spatial.transform import Rotation
 GOLDEN = "tests/golden/ekf_msckf_only.npz"
 MSCKF_METHODS = ["std", "fej", "fejt", "fej2", "oc", "ri", "ideal"]
 CONSISTENT = ["ri", "dri_sw", "dri_fej", "dli_fej", "fej", "fejt", "fej2", "oc", "ideal"]
-_CACHE = {}
-
-
-def dataset(duration=10.0, seed=3, **kw):
-    key = (duration, seed, tuple(sorted(kw.items())))
-    if key not in _CACHE:
-        _CACHE[key] = simulate(SimConfig(trajectory="circle", duration=duration, seed=seed, **kw))
-    return _CACHE[key]
 
 
 def slam(L=20, **kw):

@@ -57,18 +57,18 @@ def add_parser(sub):
                      help="initial gyro bias, rad/s (default: 1e-3 -1.5e-3 0.8e-3)")
     imu.add_argument("--ba0", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                      help="initial accelerometer bias, m/s^2 (default: 1e-2 -2e-2 1.5e-2)")
-    imu.add_argument("--gyro-noise", type=_positive, default=None, metavar="D",
+    imu.add_argument("--gyro-noise", type=_non_negative, default=None, metavar="D",
                      help="gyro white noise density, rad/s/sqrt(Hz) (default: 1.6968e-4)")
-    imu.add_argument("--accel-noise", type=_positive, default=None, metavar="D",
+    imu.add_argument("--accel-noise", type=_non_negative, default=None, metavar="D",
                      help="accelerometer white noise density, m/s^2/sqrt(Hz) (default: 2.0e-3)")
-    imu.add_argument("--gyro-walk", type=_positive, default=None, metavar="D",
+    imu.add_argument("--gyro-walk", type=_non_negative, default=None, metavar="D",
                      help="gyro bias random walk, rad/s^2/sqrt(Hz) (default: 1.9393e-5)")
-    imu.add_argument("--accel-walk", type=_positive, default=None, metavar="D",
+    imu.add_argument("--accel-walk", type=_non_negative, default=None, metavar="D",
                      help="accelerometer bias random walk, m/s^3/sqrt(Hz) (default: 3.0e-3)")
     return p
 
 
-def _positive(text):
+def _non_negative(text):
     try:
         value = float(text)
     except ValueError:

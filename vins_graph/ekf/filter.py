@@ -70,7 +70,7 @@ from ..io import Estimate
 from .. import zupt
 from ..lie import SO3
 from .imu import BA, BG, TH, ImuNoise, interval
-from .update import camera_poses, left_nullspace_project, observation_blocks, triangulate
+from .update import camera_poses, left_nullspace_project, observation_blocks, screen, triangulate
 from .slam import SlamMap
 from .variants import Ends
 
@@ -447,11 +447,7 @@ class MsckfFilter:
         R_GC, p_GC = camera_poses(R_cur, p_cur, self.calib.T_IC)
         p_f, r, parallax, converged, depth = triangulate(R_GC, p_GC, uv, starts, o["triangulation_iterations"])
 
-        poor = parallax < np.deg2rad(o["min_parallax_deg"])
-        depth_ok = np.minimum.reduceat(np.where(np.isfinite(depth), depth, -1.0), starts) >= o["min_depth_m"]
-        depth_ok &= np.maximum.reduceat(np.nan_to_num(depth, nan=np.inf), starts) <= o["max_depth_m"]
-        finite = np.isfinite(p_f).all(axis=1) & np.logical_and.reduceat(np.isfinite(r).all(axis=1), starts)
-        failed = ~poor & ~(converged & depth_ok & finite)
+        poor, failed = screen(p_f, r, parallax, converged, depth, starts, o)
         good = ~poor & ~failed
         if gate:
             self.counters["skipped_poor_parallax"] += int(poor.sum())
@@ -531,10 +527,10 @@ class MsckfFilter:
         kept = [tracks[i] for b in blocks for i in b[3]]
         return H, res, kept
 
-    def _gain(self, H, res):
-        """(dx, P+) of the Kalman update with whitened rows."""
+    def _gain(self, H, res, HP=None):
+        """(dx, P+) of the Kalman update with whitened rows (``HP``: ``H P`` if already at hand)."""
         P = self.P
-        HP = H @ P
+        HP = H @ P if HP is None else HP
         S = HP @ H.T + np.eye(len(H))
         K = np.linalg.solve(S, HP).T
         P = P - K @ HP
@@ -550,8 +546,8 @@ class MsckfFilter:
             c.R, c.p = self.coords.inject_clone(c.R, c.p, dx[15 + 6 * i:21 + 6 * i],
                                                 R_c=self.variant.coord_rotation(c.R, c.R_first))
 
-    def _kalman(self, H, res, counter="updates"):
-        dx, self.P = self._gain(H, res)
+    def _kalman(self, H, res, counter="updates", HP=None):
+        dx, self.P = self._gain(H, res, HP)
         self.counters[counter] = self.counters.get(counter, 0) + 1
         self._inject(dx)
         shift = self.variant.first_estimate_shift(dx)

@@ -28,7 +28,7 @@ import numpy as np
 
 from ..errors import DivergenceError
 from ..lie import SO3
-from .update import camera_poses, observation_blocks, project, triangulate
+from .update import camera_poses, observation_blocks, project, screen, triangulate
 
 TH_I = slice(0, 3)
 
@@ -163,7 +163,7 @@ class SlamMap:
             tc = self._theta_cols(self.features[j])
             if tc is not None:
                 H[rows, tc] += Hx[k]
-        # one chi-square test per observation (2 dof), on the 2x2 innovation covariance
+        # one chi-square test per observation (2 dof), on the 2x2 innovation covariance; the update reuses H P
         HP = H @ f.P
         S = np.einsum("kij,kjl->kil", HP.reshape(len(feats), 2, n), H.reshape(len(feats), 2, n).transpose(0, 2, 1))
         S += np.eye(2)
@@ -178,7 +178,10 @@ class SlamMap:
         H, r = H[keep], r[keep]
         if f.recorder:
             f.recorder.update(H)
-        f._kalman(*f._compress(H, r), counter="slam_updates")
+        if len(H) > n:
+            f._kalman(*f._compress(H, r), counter="slam_updates")
+        else:
+            f._kalman(H, r, counter="slam_updates", HP=HP[keep])
         self._remove_behind(seen)
 
     def _remove_behind(self, seen):
@@ -213,11 +216,10 @@ class SlamMap:
         R = np.stack([f.clones[s].R for s in slots])
         p = np.stack([f.clones[s].p for s in slots])
         R_GC, p_GC = camera_poses(R, p, f.calib.T_IC)
-        p_f, r, parallax, converged, depth = triangulate(R_GC, p_GC, uv, np.array([0]),
-                                                         o["triangulation_iterations"])
-        if (parallax[0] < np.deg2rad(o["min_parallax_deg"]) or not converged[0]
-                or not np.isfinite(p_f).all() or not np.isfinite(r).all()
-                or depth.min() < o["min_depth_m"] or depth.max() > o["max_depth_m"]):
+        starts = np.array([0])
+        p_f, r, parallax, converged, depth = triangulate(R_GC, p_GC, uv, starts, o["triangulation_iterations"])
+        poor, failed = screen(p_f, r, parallax, converged, depth, starts, o)
+        if poor[0] or failed[0]:
             self.counts["slam_init_rejected"] += 1
             return False
         p_f = p_f[0]
@@ -307,8 +309,10 @@ class SlamMap:
         Hx = np.concatenate([SO3.hat(self.features[j].p) for j in moved])     # (3k, 3)
         A = np.concatenate([-Hx, Hx], axis=1)                                  # on (theta_c0, theta_c1)
         src = np.concatenate([c0, c1])
-        J = np.eye(len(f.P))
-        J[np.ix_(rows, src)] += A
+        if f.recorder:
+            J = np.eye(len(f.P))
+            J[np.ix_(rows, src)] += A
+            f.recorder.transform(J)
         f.P = _apply_rows(f.P, rows, src, A)
         for j in moved:
             block = f.P[np.ix_(self.cols(j), self.cols(j))]
@@ -316,8 +320,6 @@ class SlamMap:
                 raise DivergenceError(f"ekf:{f.variant.name} diverged at t={f.t:.6f}: the covariance of SLAM "
                                       f"feature {self.features[j].id} is not positive definite after its anchor "
                                       f"change (min eigenvalue {np.linalg.eigvalsh(block)[0]:.3g})")
-        if f.recorder:
-            f.recorder.transform(J)
         for j in moved:
             self.features[j].anchor = new_id
         self.counts["slam_anchor_changes"] += len(moved)

@@ -91,6 +91,20 @@ def triangulate(R_GC, p_GC, uv, starts, iterations=10, tol=1e-9):
     return p_f, r, parallax, converged, p_C[:, 2]
 
 
+def screen(p_f, r, parallax, converged, depth, starts, opts):
+    """(poor parallax, failed) per track from :func:`triangulate`'s outputs and the filter's options.
+
+    Failed: not converged, a non-finite point or residual, or a depth outside
+    [min_depth_m, max_depth_m] in some view.
+    """
+    poor = parallax < np.deg2rad(opts["min_parallax_deg"])
+    depth_ok = np.minimum.reduceat(np.where(np.isfinite(depth), depth, -1.0), starts) >= opts["min_depth_m"]
+    depth_ok &= np.maximum.reduceat(np.nan_to_num(depth, nan=np.inf), starts) <= opts["max_depth_m"]
+    finite = np.isfinite(p_f).all(axis=1) & np.logical_and.reduceat(np.isfinite(r).all(axis=1), starts)
+    failed = ~poor & ~(converged & depth_ok & finite)
+    return poor, failed
+
+
 def observation_blocks(R_lin, p_lin, p_f_lin, T_IC):
     """World-frame (H_theta, H_p, H_f) of each observation, each (M, 2, 3)."""
     R_GC, p_GC = camera_poses(R_lin, p_lin, T_IC)
