@@ -75,6 +75,9 @@ STEPS = [
       "--markdown", "{dir}/report.md"]),
     ("reproduce_ocvslam_sim1", "OC-V-SLAM Fig. 3.2: EKF V-SLAM std/oc/ideal/fej/ri/dri_sw, 20 runs x 300 s "
      "(issue 16)", ["--out", "{dir}", "--jobs", "{jobs}", "--quiet"]),
+    ("magnav_study", "magneto-inertial EKF mi:std / mi:ri, 20 runs x 60 s of circle, figure8 and sine3d in the "
+     "dipole scene: NEES band, heading invariance, the uniform field (issue 17)",
+     ["--out", "{dir}", "--jobs", "{jobs}", "--quiet"]),
     ("euroc_table", "EuRoC V1_01_easy accuracy table and heading invariance (issue 6)",
      ["--json", "{dir}/euroc_table.json", "--markdown", "{dir}/report.md", "--heading-check"]),
     ("bench_ekf", "MSCKF timing benchmark (issue 3)", ["--out", "{dir}", "--jobs", "{jobs}"]),

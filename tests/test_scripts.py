@@ -198,3 +198,20 @@ def test_reproduce_ocvslam_sim1_writes_the_figure_and_the_map_size(tmp_path):
     for figure in ("fig_3_2.png", "yaw_100s.png"):
         image = matplotlib.image.imread(out / figure)
         assert image.shape[0] > 300 and image.std() > 0.01
+
+
+def test_magnav_study_reports_its_checks(tmp_path):
+    import json
+    out = tmp_path / "magnav"
+    proc = run_script("magnav_study.py", "--out", out, "--runs", 2, "--duration", 6, "--trajectories", "circle",
+                      "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    d = json.loads((out / "magnav.json").read_text())
+    ri, std = d["table"]["circle"]["mi:ri"], d["table"]["circle"]["mi:std"]
+    assert ri["runs_valid"] == 2 and std["runs_valid"] == 2 and 0 < ri["ate_pos_m"] < 1.0
+    # the checks are computed, not printed as passed: heading invariance holds for ri, not for std
+    assert d["heading"]["circle"]["mi:ri"]["max_position_difference_m"] < 1e-6
+    assert d["heading"]["circle"]["mi:std"]["max_position_difference_m"] > 1e-4
+    checks = {what: ok for _, what, ok in d["checks"]}
+    assert checks["earth: velocity reported unobservable"] and checks["mi:ri heading invariant (1e-6 m)"]
+    assert f"{sum(checks.values())} of {len(checks)} checks pass" in proc.stdout

@@ -18,7 +18,7 @@ from .initial import InitialState, PriorConfig, initial_state
 
 # family -> module that registers it on import
 FAMILY_MODULES = {"ekf": "vins_graph.ekf", "smoother": "vins_graph.smoother", "gtsam": "vins_graph.smoother",
-                  "offline": "vins_graph.smoother.offline"}
+                  "offline": "vins_graph.smoother.offline", "mi": "vins_graph.magnav"}
 _REGISTRY: dict = {}
 
 

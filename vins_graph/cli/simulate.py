@@ -7,7 +7,7 @@ def add_parser(sub):
     p = sub.add_parser(
         "simulate", help="simulate IMU and camera measurements along a trajectory",
         description="Simulate a visual-inertial dataset (imu.csv, features.csv, groundtruth.csv, landmarks.csv, "
-                    "frames.csv, calibration.yaml) along a built-in trajectory (circle, sine3d, figure8, handheld) or a "
+                    "frames.csv, calibration.yaml; with --mag-scene also mag.csv, magfield.csv, magscene.yaml) along a built-in trajectory (circle, sine3d, figure8, handheld) or a "
                     "trajectory file 'timestamp tx ty tz qx qy qz qw'.")
     p.add_argument("--trajectory", default="circle", metavar="NAME|FILE",
                    help="circle, sine3d, figure8, handheld (seeded walking with head-like rotations), or a "
@@ -65,6 +65,18 @@ def add_parser(sub):
                      help="gyro bias random walk, rad/s^2/sqrt(Hz) (default: 1.9393e-5)")
     imu.add_argument("--accel-walk", type=_non_negative, default=None, metavar="D",
                      help="accelerometer bias random walk, m/s^3/sqrt(Hz) (default: 3.0e-3)")
+    mag = p.add_argument_group("magnetometer array")
+    mag.add_argument("--mag-scene", default=None, metavar="earth|dipoles|FILE",
+                     help="simulate a magnetometer array in this field: earth (uniform, 47 uT at 64 deg "
+                          "inclination), dipoles (earth plus 30 dipoles of 1-50 A m^2 placed 0.5-3 m from the "
+                          "path), or a scene file (earth_uT, dipoles; see magscene.yaml of a simulated dataset); "
+                          "writes mag.csv, magfield.csv and magscene.yaml (default: no magnetometer)")
+    mag.add_argument("--mag-rate", type=float, default=100.0, metavar="HZ",
+                     help="array sample rate; must divide the IMU rate (default: 100)")
+    mag.add_argument("--mag-noise", type=_non_negative, default=0.05, metavar="UT",
+                     help="white noise sigma per axis and sample, uT (default: 0.05)")
+    mag.add_argument("--mag-cube", type=float, default=0.2, metavar="M",
+                     help="edge of the cube whose 8 corners hold the sensors, metres (default: 0.2)")
     return p
 
 
@@ -119,7 +131,8 @@ def config_from_args(args):
         max_features=args.max_features, fov_deg=args.fov_deg, camera_facing=args.camera_facing,
         distortion=args.distortion, T_IC=None if T_IC is None else np.asarray(T_IC), imu_noise=not args.noise_free,
         landmarks=args.landmarks, min_depth=args.min_depth, max_depth=args.max_depth, name=args.name,
-        knot_dt=args.knot_dt, static_start_s=args.static_start, **kw)
+        knot_dt=args.knot_dt, static_start_s=args.static_start, mag_scene=args.mag_scene,
+        mag_rate_hz=args.mag_rate, mag_noise_uT=args.mag_noise, mag_cube_m=args.mag_cube, **kw)
 
 
 def main(args):
@@ -137,5 +150,7 @@ def main(args):
     per_frame = np.bincount(np.searchsorted(ds.camera_times, ds.features.t), minlength=len(ds.camera_times))
     print(f"simulated {ds.meta['name']}: {ds.meta['duration']:.2f} s, {len(ds.imu.t)} IMU samples, "
           f"{len(ds.camera_times)} frames, {per_frame.mean():.1f} features/frame, "
-          f"{len(ds.landmarks['id'])} tracks -> {args.out}")
+          f"{len(ds.landmarks['id'])} tracks"
+          + ("" if ds.mag is None else f", {len(ds.magfield.t)} magnetometer samples x "
+             f"{len(ds.calibration.magnetometer.offsets_m)} sensors ({ds.magscene.name})") + f" -> {args.out}")
     return 0

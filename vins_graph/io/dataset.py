@@ -17,6 +17,7 @@ import yaml
 from ..conventions import GRAVITY_G, STATE_COLUMNS, TIME_FMT, VALUE_FMT
 from ..errors import DatasetError
 from .atomic import atomic_path
+from .mag import MagArray, MagData, MagFieldTruth, read_mag, read_magfield, write_mag, write_magfield
 from .table import LINE, check_quaternions, check_times, read_csv_columns, write_csv
 
 FORMAT_VERSION = 1
@@ -43,6 +44,7 @@ class Calibration:
     gyro_random_walk: float = 1.9393e-05     # rad/s^2/sqrt(Hz)
     accel_random_walk: float = 3.0e-03       # m/s^3/sqrt(Hz)
     gravity: np.ndarray = field(default_factory=lambda: GRAVITY_G.copy())
+    magnetometer: MagArray | None = None    # the array's geometry and noise, when the data has mag.csv
 
     @property
     def K(self):
@@ -80,6 +82,7 @@ class Calibration:
                 "accel_random_walk": float(self.accel_random_walk),
             },
             "gravity": [float(x) for x in self.gravity],
+            **({} if self.magnetometer is None else {"magnetometer": self.magnetometer.to_dict()}),
         }
 
     @classmethod
@@ -106,6 +109,7 @@ class Calibration:
                 gyro_random_walk=float(imu["gyro_random_walk"]),
                 accel_random_walk=float(imu["accel_random_walk"]),
                 gravity=np.array(d.get("gravity", GRAVITY_G), dtype=float),
+                magnetometer=None if d.get("magnetometer") is None else MagArray.from_dict(d["magnetometer"], path),
             )
         except DatasetError:
             raise
@@ -218,6 +222,9 @@ class Dataset:
     landmarks: dict | None = None   # {"id": (L,), "p_G": (L, 3)}
     camera_times: np.ndarray | None = None  # frame times, including frames with no features
     meta: dict = field(default_factory=dict)  # name, seed, source, ...
+    mag: MagData | None = None                # magnetometer array samples (mag.csv)
+    magfield: MagFieldTruth | None = None     # true world field and gradient at the IMU (magfield.csv)
+    magscene: object | None = None            # the simulated scene (sim.magfield.MagScene, magscene.yaml)
 
     @property
     def frame_times(self):
@@ -241,7 +248,10 @@ class Dataset:
             gt = GroundTruth(gt.t, gt.p_GI @ R_w.T + t_w, q, gt.v_GI @ R_w.T, gt.bg, gt.ba)
         if lm is not None:
             lm = {"id": lm["id"], "p_G": np.asarray(lm["p_G"]) @ R_w.T + t_w}
-        return self.replace(groundtruth=gt, landmarks=lm)
+        # the array measures in the body frames, so mag.csv does not change with the field's world
+        truth = None if self.magfield is None else self.magfield.transformed(R_w)
+        scene = None if self.magscene is None else self.magscene.transformed(R_w, t_w)
+        return self.replace(groundtruth=gt, landmarks=lm, magfield=truth, magscene=scene)
 
 
 # ---------------------------------------------------------------- writing
@@ -270,6 +280,12 @@ def write_dataset(ds: Dataset, out):
         lm = ds.landmarks
         write_csv(out / "landmarks.csv", ["feature_id", "x", "y", "z"],
                   [lm["id"], *np.asarray(lm["p_G"]).T], ["%d"] + [VALUE_FMT] * 3)
+    if ds.mag is not None:
+        write_mag(out / "mag.csv", ds.mag)
+    if ds.magfield is not None:
+        write_magfield(out / "magfield.csv", ds.magfield)
+    if ds.magscene is not None:
+        ds.magscene.write(out / "magscene.yaml")
 
 
 def write_groundtruth(path, gt: GroundTruth):
@@ -362,4 +378,10 @@ def read_dataset(folder) -> Dataset:
         cam_times = c["t"]
     meta = dict(raw.get("dataset") or {})
     meta.setdefault("source", str(folder))
-    return Dataset(calib, imu, feats, gt, lm, cam_times, meta)
+    mag = read_mag(folder / "mag.csv", calib.magnetometer) if (folder / "mag.csv").exists() else None
+    truth = read_magfield(folder / "magfield.csv") if (folder / "magfield.csv").exists() else None
+    scene = None
+    if (folder / "magscene.yaml").exists():
+        from ..sim.magfield import read_scene
+        scene = read_scene(folder / "magscene.yaml")
+    return Dataset(calib, imu, feats, gt, lm, cam_times, meta, mag, truth, scene)

@@ -10,6 +10,10 @@ Defaults
     ``ba0 = (1.0, -2.0, 1.5) 1e-2 m/s^2`` and random-walk (unless ``imu_noise``
     is off, when the IMU is noise free and the biases stay constant).
 
+Magnetometer (``mag_scene``, default none): an array of 8 sensors at the
+corners of a 0.2 m cube, 100 Hz, 0.05 uT white noise per axis, in the scene
+of :mod:`.magfield`; it shares the ``imu_noise`` switch.
+
 Timing: IMU samples at ``t_k = k / imu_rate_hz``; every camera frame time is
 one of those floats exactly (the rate ratio must be an integer).  Ground
 truth is given at every IMU sample.
@@ -70,6 +74,11 @@ class SimConfig:
     gravity: float = 9.81
     knot_dt: float = 0.1                # B-spline knot spacing, seconds
     static_start_s: float = 0.0         # rest this long at the first pose, then start smoothly (1 s ramp)
+    mag_scene: str | None = None        # None: no magnetometer; earth | dipoles | scene file (sim.magfield)
+    mag_rate_hz: float = 100.0          # must divide the IMU rate
+    mag_noise_uT: float = 0.05          # white noise sigma per axis and sample
+    mag_cube_m: float = 0.2             # default array: 8 sensors at the corners of this cube
+    mag_offsets: np.ndarray | None = None  # (J, 3) sensor offsets in I; None: the cube
     name: str | None = None             # dataset name (default: the trajectory's name)
 
     def resolved_T_IC(self):
@@ -115,9 +124,23 @@ class SimConfig:
             raise ConfigError(f"knot_dt must be positive, got {self.knot_dt}")
         if not self.static_start_s >= 0:
             raise ConfigError(f"static_start_s must be >= 0, got {self.static_start_s}")
+        if self.mag_scene is not None:
+            ratio = self.imu_rate_hz / self.mag_rate_hz if self.mag_rate_hz > 0 else 0.0
+            if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+                raise ConfigError(f"imu_rate_hz / mag_rate_hz must be a whole number, got {self.imu_rate_hz} / "
+                                  f"{self.mag_rate_hz}")
+            if not (self.mag_noise_uT >= 0 and self.mag_cube_m > 0):
+                raise ConfigError("mag_noise_uT must be >= 0 and mag_cube_m positive")
+            self.mag_array().check("mag_offsets")
         depth = self.generated_depth
         if depth is not None and (np.shape(depth) != (2,) or not 0 < float(depth[0]) < float(depth[1])):
             raise ConfigError(f"generated_depth must be two depths 0 < near < far, got {depth!r}")
+
+    def mag_array(self):
+        from ..io.mag import MagArray, cube_offsets
+        r = cube_offsets(self.mag_cube_m) if self.mag_offsets is None else np.asarray(self.mag_offsets, float)
+        # a zero sigma (noise-free array) still needs a positive nominal noise for the estimators
+        return MagArray(r, float(self.mag_rate_hz), float(self.mag_noise_uT) or 0.05)
 
     def calibration(self) -> Calibration:
         intr = dict(EUROC_CAM0)
@@ -131,7 +154,8 @@ class SimConfig:
             camera_rate_hz=float(self.camera_rate_hz), pixel_noise_px=float(self.pixel_noise_px),
             imu_rate_hz=float(self.imu_rate_hz), gyro_noise_density=self.gyro_noise_density,
             accel_noise_density=self.accel_noise_density, gyro_random_walk=self.gyro_random_walk,
-            accel_random_walk=self.accel_random_walk, gravity=np.array([0.0, 0.0, -float(self.gravity)]))
+            accel_random_walk=self.accel_random_walk, gravity=np.array([0.0, 0.0, -float(self.gravity)]),
+            magnetometer=None if self.mag_scene is None else self.mag_array())
 
 
 @dataclass
@@ -224,6 +248,8 @@ def simulate(config: SimConfig | None = None) -> Dataset:
     if cfg.pixel_noise:
         uv += cfg.pixel_noise_px * noise
 
+    mag = _magnetometer(cfg, calib.magnetometer, t, state, rng) if cfg.mag_scene is not None else None
+
     q_GI = _continuous_quaternions(state.R_GI)
     n_tracks = len(obs.track_landmark)
     meta = {"seed": int(cfg.seed), "name": cfg.name or traj.name,
@@ -235,6 +261,8 @@ def simulate(config: SimConfig | None = None) -> Dataset:
             "bg0": [float(x) for x in cfg.bg0], "ba0": [float(x) for x in cfg.ba0],
             "knot_dt": float(cfg.knot_dt), "file_time_offset": float(traj.t_offset),
             "static_start_s": float(cfg.static_start_s)}
+    if mag is not None:
+        meta["mag_scene"] = mag[2].name
     return Dataset(
         calibration=calib,
         imu=ImuData(t, gyro, accel),
@@ -243,5 +271,26 @@ def simulate(config: SimConfig | None = None) -> Dataset:
         landmarks={"id": np.arange(n_tracks, dtype=np.int64), "p_G": obs.points_G[obs.track_landmark],
                    "point": obs.track_landmark},
         camera_times=camera_times,
-        meta=meta)
+        meta=meta,
+        **({} if mag is None else {"mag": mag[0], "magfield": mag[1], "magscene": mag[2]}))
+
+
+def _magnetometer(cfg, array, t, state, rng):
+    """``(MagData, MagFieldTruth, MagScene)``: sensor j measures B^I(p + R r_j) = R^T B^G(p + R r_j)."""
+    from ..io.mag import MagData, MagFieldTruth
+    from .magfield import make_scene
+    scene = make_scene(cfg.mag_scene, rng["magscene"], state.p_GI)
+    idx = np.arange(0, len(t), int(round(cfg.imu_rate_hz / cfg.mag_rate_hz)))
+    R, p = state.R_GI[idx], state.p_GI[idx]
+    r = np.asarray(array.offsets_m)
+    at = p[:, None, :] + np.einsum("nij,kj->nki", R, r)                      # (N, J, 3) sensor positions in G
+    B_G = scene.field(at.reshape(-1, 3)).reshape(len(idx), len(r), 3)
+    B_I = np.einsum("nji,nkj->nki", R, B_G)
+    B_I += cfg.mag_noise_uT * rng["mag"].standard_normal(B_I.shape) if cfg.imu_noise else 0.0
+    # a real sensor clips at its range; the reader skips such samples
+    B_I = np.clip(B_I, -array.saturation_uT, array.saturation_uT)
+    B0, G0 = scene.field_and_gradient(p)
+    n, J = len(idx), len(r)
+    mag = MagData(np.repeat(t[idx], J), np.tile(np.arange(J), n), B_I.reshape(-1, 3))
+    return mag, MagFieldTruth(t[idx], B0, G0), scene
 

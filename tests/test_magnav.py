@@ -1,0 +1,204 @@
+"""The magneto-inertial EKF (mi:std, mi:ri): Jacobians, nullspace, invariance, consistency, bad input."""
+import numpy as np
+import pytest
+
+from vins_graph.cli import main
+from vins_graph.ekf.imu import ImuNoise
+from vins_graph.estimators import RunConfig, resolve_initial, run_method
+from vins_graph.eval.evaluate import evaluate
+from vins_graph.lie import SO3
+from vins_graph.magnav.filter import (FB, N_STATE, TH, RightInvariantError, WorldError, interval,
+                                      MagInertialFilter)
+from vins_graph.magnetic import fit_field
+from vins_graph.sim import SimConfig, simulate
+
+UP = np.array([0.0, 0.0, 1.0])
+
+
+@pytest.fixture(scope="module")
+def short():
+    return simulate(SimConfig(duration=3.0, seed=5, mag_scene="dipoles"))
+
+
+@pytest.fixture(scope="module")
+def long():
+    return simulate(SimConfig(duration=60.0, seed=6, mag_scene="dipoles"))
+
+
+def _interval_inputs(ds, k=120):
+    fit = fit_field(ds.mag, ds.calibration.magnetometer)
+    ts, gyro, accel = ds.imu.segment(fit.t[k], fit.t[k + 1])
+    R, p, v, bg, ba = ds.groundtruth.state(fit.t[k])
+    B = ds.magfield.B_G[np.searchsorted(ds.magfield.t, fit.t[k])]
+    state = (R, p, v, bg + [1e-3, -2e-3, 5e-4], ba + [0.02, 0.01, -0.03], B + [0.3, -0.2, 0.1])
+    args = (ts, gyro, accel, fit.G_I[k], fit.G_I[k + 1], fit.cov[k, 3:, 3:], ds.calibration.gravity,
+            ImuNoise(ds.calibration))
+    return state, args
+
+
+def _errors(coords, nominal, other):
+    """Own-coordinate error of ``other`` relative to ``nominal`` (R, p, v, bg, ba, B)."""
+    th = SO3.log(other[0] @ nominal[0].T)
+    if coords is WorldError:
+        d = [other[i] - nominal[i] for i in (1, 2)]
+        dB = other[5] - nominal[5]
+    else:
+        E, Ji = SO3.exp(th), SO3.Jl_inv(th)
+        d = [Ji @ (other[i] - E @ nominal[i]) for i in (1, 2)]
+        dB = Ji @ (other[5] - E @ nominal[5])
+    return np.concatenate([th, *d, other[3] - nominal[3], other[4] - nominal[4], dB])
+
+
+def _perturb(coords, state, dx):
+    R, p, v, B = coords.inject(state[0], state[1], state[2], state[5], dx)
+    return (R, p, v, state[3] + dx[9:12], state[4] + dx[12:15], B)
+
+
+@pytest.mark.parametrize("coords", [WorldError, RightInvariantError], ids=["std", "ri"])
+def test_phi_matches_finite_differences_of_the_discrete_model(short, coords):
+    """The model is not log-linear (the paper's footnote 3): every Phi column is checked numerically."""
+    state, args = _interval_inputs(short)
+    R1, p1, v1, B1, Phi_w, _ = interval(state, *args)
+    M0 = coords.state_map(state[1], state[2], state[5])
+    M1 = coords.state_map(p1, v1, B1)
+    Phi = M1 @ Phi_w @ np.linalg.inv(M0)
+    end = (R1, p1, v1, state[3], state[4], B1)
+    num = np.zeros((N_STATE, N_STATE))
+    h = 1e-6
+    for i in range(N_STATE):
+        e = np.zeros(N_STATE)
+        e[i] = h
+        plus, minus = (interval(_perturb(coords, state, s * e), *args) for s in (1, -1))
+        ends = [(x[0], x[1], x[2], state[3] + s * e[9:12], state[4] + s * e[12:15], x[3])
+                for x, s in ((plus, 1), (minus, -1))]
+        num[:, i] = (_errors(coords, end, ends[0]) - _errors(coords, end, ends[1])) / (2 * h)
+    scale = np.abs(Phi).max(axis=0)
+    assert np.abs(num - Phi).max(axis=0).max() / scale.min() < 1e-6, np.abs(num - Phi).max()
+    assert np.abs(Phi[FB, FB] - np.eye(3)).max() < 1e-12     # B enters its own row with the identity
+    assert np.abs(Phi[FB, 3:6]).max() < 1e-12                   # and never depends on the position
+
+
+def test_ri_nullspace_is_constant_and_propagated_exactly(short):
+    """Eqs. (42)-(45): N does not depend on the estimate, Phi N = N, and H N = 0."""
+    state, args = _interval_inputs(short)
+    rng = np.random.default_rng(0)
+    N_ref = None
+    for _ in range(5):
+        p, v, B = rng.normal(0, 5, 3), rng.normal(0, 1, 3), rng.normal(0, 40, 3)
+        N = RightInvariantError.state_map(p, v, B) @ WorldError.basis(p, v, B)
+        N_ref = N if N_ref is None else N_ref
+        assert np.abs(N - N_ref).max() < 1e-12
+    assert np.allclose(N_ref[TH, 0], UP) and np.abs(N_ref[3:, 0]).max() < 1e-12
+    R1, p1, v1, B1, Phi_w, _ = interval(state, *args)
+    M0 = RightInvariantError.state_map(state[1], state[2], state[5])
+    Phi = RightInvariantError.state_map(p1, v1, B1) @ Phi_w @ np.linalg.inv(M0)
+    assert np.abs(Phi @ N_ref - N_ref).max() < 1e-12
+    # H in ri coordinates: [0 ... 0, R^T], and H N = 0 at any estimate
+    H_w = np.zeros((3, N_STATE))
+    H_w[:, TH] = R1.T @ SO3.hat(B1)
+    H_w[:, FB] = R1.T
+    H = H_w @ np.linalg.inv(RightInvariantError.state_map(p1, v1, B1))
+    assert np.abs(H[:, :15]).max() < 1e-12 and np.allclose(H[:, FB], R1.T)
+    assert np.abs(H @ N_ref).max() < 1e-12
+
+
+def test_std_yaw_direction_moves_with_the_estimate(short):
+    """World-frame error: the yaw direction's B block is g x B, so an update that moves B moves it;
+    Phi still maps the propagated direction exactly (the failure is at the updates)."""
+    state, args = _interval_inputs(short)
+    B = state[5]
+    N0 = WorldError.basis(state[1], state[2], B)
+    assert np.allclose(N0[FB, 0], np.cross(UP, B))
+    assert np.abs(WorldError.basis(state[1], state[2], B + [1.0, 0, 0])[FB, 0] - N0[FB, 0]).max() > 0.5
+    R1, p1, v1, B1, Phi_w, _ = interval(state, *args)
+    assert np.abs(Phi_w @ N0 - WorldError.basis(p1, v1, B1)).max() < 1e-9
+
+
+@pytest.mark.parametrize("variant", ["std", "ri"])
+def test_world_transform_moves_estimates_exactly(long, variant):
+    """Property 1 (eq. 24): rotate the world about gravity and translate it (trajectory, landmarks,
+    field); the output is the same transform of the original."""
+    init = resolve_initial(long, RunConfig(init="draw"))
+    R_w, t_w = SO3.exp([0, 0, 1.1]), np.array([40.0, -25.0, 3.0])
+    a = run_method(f"mi:{variant}", long, RunConfig(initial=init)).estimate
+    b = run_method(f"mi:{variant}", long.transformed_world(R_w, t_w),
+                   RunConfig(initial=init.transformed(R_w, t_w))).estimate
+    assert np.abs(b.p_GI - (a.p_GI @ R_w.T + t_w)).max() < 1e-6
+    assert np.abs(R_w @ a.R_GI - b.R_GI).max() < 1e-9
+
+
+@pytest.fixture(scope="module")
+def heading(long):
+    out = {}
+    for v in ("std", "ri"):
+        a, b = (run_method(f"mi:{v}", long, RunConfig(init="draw", init_yaw_sigma_deg=s)).estimate
+                for s in (0.1, 30.0))
+        out[v] = (np.abs(a.p_GI - b.p_GI).max(), np.sqrt(b.cov[:, 2, 2]))
+    return out
+
+
+def test_ri_is_heading_invariant(heading):
+    """Definition 2: the initial yaw sigma (0.1 vs 30 deg) does not change mi:ri's estimate; std's does."""
+    assert heading["ri"][0] < 1e-6, heading["ri"][0]
+    assert heading["std"][0] > 1e-3, heading["std"][0]
+
+
+def test_yaw_sigma_never_shrinks_for_ri(heading):
+    """The 30 deg inflation along the yaw direction gets no information (H N = 0, Phi N = N).  P0's
+    base part of yaw (0.5 deg), correlated with velocity in invariant coordinates, may shrink: by at
+    most its own share, 1.4e-4 of the sigma."""
+    ri, std = heading["ri"][1], heading["std"][1]
+    assert ri.min() >= np.deg2rad(30.0) * (1 - 1e-9) and ri.min() / ri[0] > 1 - 1.4e-4
+    assert std.min() / std[0] < 0.5          # std gains yaw information it does not have
+
+
+def test_ri_is_accurate_and_consistent_on_the_dipole_scene(long):
+    ev = evaluate(run_method("mi:ri", long, RunConfig()).estimate, long.groundtruth)
+    assert ev.ate_m < 0.3 and ev.ate_deg < 1.5
+    # one run: a loose band; the 20-run bound is the study's (scripts/magnav_study.py)
+    assert 0.5 < ev.nees_ori < 8 and 0.5 < ev.nees_pos < 8, (ev.nees_ori, ev.nees_pos)
+
+
+def _velocity_sigma(ds):
+    filt = MagInertialFilter(ds, RunConfig(), "ri")
+    res = filt.run()
+    return res, np.sqrt(np.trace(filt.P[6:9, 6:9])), np.sqrt(np.trace(res.estimate.cov[-1, 3:6, 3:6]))
+
+
+def test_uniform_field_leaves_velocity_unobservable_and_says_so(short):
+    """In ``earth`` (grad B = 0) the field is a compass only: velocity and position drift as in pure
+    inertial navigation and the filter's sigmas grow with them; in ``dipoles`` they stay bounded."""
+    res, sig_v, sig_p = _velocity_sigma(simulate(SimConfig(duration=20.0, seed=2, mag_scene="earth")))
+    assert any("not observable" in w for w in res.info["warnings"])
+    assert res.info["counters"]["mag_weak_gradient_share"] > 0.95
+    sig_v0, sig_p0 = np.sqrt(3) * 0.05, np.sqrt(3) * 0.02      # PriorConfig's 0.05 m/s and 0.02 m per axis
+    assert sig_v > 2 * sig_v0 and sig_p > 20 * sig_p0, (sig_v, sig_p)
+    res, sig_v, sig_p = _velocity_sigma(simulate(SimConfig(duration=20.0, seed=2, mag_scene="dipoles")))
+    assert res.info["warnings"] == [] and sig_v < sig_v0 and sig_p < 10 * sig_p0, (sig_v, sig_p)
+
+
+def test_deterministic(short):
+    a, b = (run_method("mi:ri", short, RunConfig()).estimate for _ in range(2))
+    assert np.array_equal(a.p_GI, b.p_GI) and np.array_equal(a.cov, b.cov)
+
+
+def test_mi_on_data_without_a_magnetometer_is_a_clear_error(tmp_path, capsys):
+    from vins_graph.io import write_dataset
+    write_dataset(simulate(SimConfig(duration=1.0, seed=1)), tmp_path / "ds")
+    out = tmp_path / "out"
+    assert main(["run", "--data", str(tmp_path / "ds"), "--method", "mi:ri", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "needs magnetometer data" in err and "Traceback" not in err
+    assert not (out / "run.json").exists()
+    assert main(["run", "--data", str(tmp_path / "ds"), "--method", "mi:ri", "--set", "bogus=1",
+                 "--out", str(out)]) == 2
+
+
+def test_run_cli_on_a_simulated_array(tmp_path, capsys):
+    ds = tmp_path / "ds"
+    assert main(["simulate", "--duration", "5", "--mag-scene", "dipoles", "--out", str(ds)]) == 0
+    out = tmp_path / "out"
+    assert main(["run", "--data", str(ds), "--method", "mi:ri", "--out", str(out)]) == 0
+    import json
+    run = json.loads((out / "run.json").read_text())
+    assert run["counters"]["mag_updates"] == 499 and run["warnings"] == []
