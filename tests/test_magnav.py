@@ -202,3 +202,68 @@ def test_run_cli_on_a_simulated_array(tmp_path, capsys):
     import json
     run = json.loads((out / "run.json").read_text())
     assert run["counters"]["mag_updates"] == 499 and run["warnings"] == []
+
+
+# ------------------------------------------------------------ the MSCKF with the array (mvins)
+
+@pytest.fixture(scope="module")
+def mid():
+    return simulate(SimConfig(duration=20.0, seed=8, mag_scene="dipoles"))
+
+
+def _mvins_observability(ds, variant_name):
+    from vins_graph.ekf import MsckfFilter, ObservabilityRecorder, make_variant
+    rec = ObservabilityRecorder()
+    variant = make_variant(variant_name)
+    f = MsckfFilter(ds, RunConfig(init="draw", options={"magnetometer": True}), variant, recorder=rec)
+    N0 = np.vstack([variant.start_basis((f.R, f.p, f.v), f.truth), f.field.basis_block(f.p, f.v)])
+    f.run()
+    O = rec.matrix
+    assert O.shape[1] == 18 and f.field.counts["mag_updates"] > 90
+    return np.linalg.norm(O @ N0, axis=0) / (np.linalg.norm(O) * np.linalg.norm(N0, axis=0))
+
+
+def test_mvins_observability(short):
+    """ri keeps the four unobservable directions through visual and magnetic updates; std sees yaw."""
+    ri = _mvins_observability(short, "ri")
+    assert ri.max() < 1e-6, ri
+    std = _mvins_observability(short, "std")
+    assert std[0] > 1e-6 and std[1:].max() < 1e-6, std
+
+
+@pytest.mark.parametrize("variant", ["std", "ri"])
+def test_mvins_world_transform_moves_estimates_exactly(mid, variant):
+    init = resolve_initial(mid, RunConfig(init="draw"))
+    R_w, t_w = SO3.exp([0, 0, -0.8]), np.array([-15.0, 35.0, 2.0])
+    a = run_method(f"mvins:{variant}", mid, RunConfig(initial=init)).estimate
+    b = run_method(f"mvins:{variant}", mid.transformed_world(R_w, t_w),
+                   RunConfig(initial=init.transformed(R_w, t_w))).estimate
+    assert np.abs(b.p_GI - (a.p_GI @ R_w.T + t_w)).max() < 1e-6
+
+
+def test_mvins_ri_is_heading_invariant_and_std_is_not(mid):
+    diff = {}
+    for v in ("std", "ri"):
+        a, b = (run_method(f"mvins:{v}", mid, RunConfig(init="draw", init_yaw_sigma_deg=s)).estimate
+                for s in (0.1, 30.0))
+        diff[v] = np.abs(a.p_GI - b.p_GI).max()
+    assert diff["ri"] < 1e-6 and diff["std"] > 1e-4, diff
+
+
+def test_the_magnetometer_makes_the_msckf_more_accurate(mid):
+    ekf = evaluate(run_method("ekf:ri", mid, RunConfig()).estimate, mid.groundtruth)
+    mv = evaluate(run_method("mvins:ri", mid, RunConfig()).estimate, mid.groundtruth)
+    assert mv.ate_m < 0.5 * ekf.ate_m, (mv.ate_m, ekf.ate_m)
+    assert 0.2 < mv.nees_ori < 8 and 0.2 < mv.nees_pos < 8, (mv.nees_ori, mv.nees_pos)
+
+
+def test_mvins_bad_input(tmp_path, capsys):
+    from vins_graph.io import write_dataset
+    write_dataset(simulate(SimConfig(duration=1.0, seed=1)), tmp_path / "ds")
+    for method, message in (("mvins:ri", "needs magnetometer data"), ("mvins:fej", "unknown method"),
+                            ("ekf:fej[magnetometer=true]", "needs magnetometer data")):
+        out = tmp_path / "out"
+        assert main(["run", "--data", str(tmp_path / "ds"), "--method", method, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err and "Traceback" not in err, err
+        assert not (out / "run.json").exists()

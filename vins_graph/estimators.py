@@ -18,7 +18,8 @@ from .initial import InitialState, PriorConfig, initial_state
 
 # family -> module that registers it on import
 FAMILY_MODULES = {"ekf": "vins_graph.ekf", "smoother": "vins_graph.smoother", "gtsam": "vins_graph.smoother",
-                  "offline": "vins_graph.smoother.offline", "mi": "vins_graph.magnav"}
+                  "offline": "vins_graph.smoother.offline", "mi": "vins_graph.magnav",
+                  "mvins": "vins_graph.ekf"}
 _REGISTRY: dict = {}
 
 

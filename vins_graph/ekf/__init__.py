@@ -5,9 +5,11 @@ invariant family dri_naive, dri_fej, dri_sw, dli_naive, dli_fej.
 
 ``ekf:VARIANT`` runs :class:`~vins_graph.ekf.filter.MsckfFilter` with the
 strategy object of :mod:`vins_graph.ekf.variants`; options are documented in
-:mod:`vins_graph.ekf.filter`.
+:mod:`vins_graph.ekf.filter`.  ``mvins:VARIANT`` is the same filter with the
+magnetometer array (:mod:`vins_graph.ekf.field`).
 """
 from ..estimators import register
+from .field import SUPPORTED
 from .filter import DEFAULTS, MsckfFilter, ObservabilityRecorder
 from .variants import VARIANTS, make_variant
 
@@ -26,3 +28,17 @@ class EkfEstimator:
 @register("ekf", list(VARIANTS))
 def _factory(variant):
     return EkfEstimator(variant)
+
+
+class MvinsEstimator(EkfEstimator):
+    """The MSCKF with the magnetometer array (``magnetometer=true``, :mod:`vins_graph.ekf.field`)."""
+
+    def run(self, dataset, config, recorder=None):
+        import dataclasses
+        config = dataclasses.replace(config, options={**config.options, "magnetometer": True})
+        return super().run(dataset, config, recorder)
+
+
+@register("mvins", list(SUPPORTED))
+def _mvins_factory(variant):
+    return MvinsEstimator(variant)

@@ -76,7 +76,8 @@ from .variants import Ends
 
 DEFAULTS = {"clones": 11, "max_imu_gap_s": 0.05, "chi2_gate": 0.95, "min_track": 2, "min_parallax_deg": 0.5,
             "min_depth_m": 0.1, "max_depth_m": 200.0, "pixel_noise_px": None, "triangulation_iterations": 10,
-            "update_iterations": 1, "lost_s": 3.0, "jacobian_noise": False, "slam_features": 0, "msckf": True}
+            "update_iterations": 1, "lost_s": 3.0, "jacobian_noise": False, "slam_features": 0, "msckf": True,
+            "magnetometer": False}
 COUNTERS = ("features_updated", "skipped_short_track", "skipped_poor_parallax", "skipped_triangulation",
             "skipped_chi2", "observations_nan", "frames_without_features", "frames_before_start",
             "frames_after_imu", "imu_gaps", "updates", "compressed_updates", "zupt_updates")
@@ -113,6 +114,8 @@ def parse_options(options):
         raise ConfigError(f"ekf option slam_features must be a whole number >= 0, got {opts['slam_features']}")
     if not isinstance(opts["msckf"], bool):
         raise ConfigError(f"ekf option msckf is true or false, got {opts['msckf']!r}")
+    if not isinstance(opts["magnetometer"], bool):
+        raise ConfigError(f"ekf option magnetometer is true or false, got {opts['magnetometer']!r}")
     if opts["max_imu_gap_s"] <= 0:
         raise ConfigError(f"ekf option max_imu_gap_s must be positive, got {opts['max_imu_gap_s']}")
     return opts
@@ -181,7 +184,12 @@ class ObservabilityRecorder:
     """
 
     def __init__(self):
-        self.T = np.eye(15)
+        self.start(15)
+
+    def start(self, n_imu):
+        """An empty record for an IMU block of n_imu error states (18 with the magnetic field)."""
+        self.n_imu = n_imu
+        self.T = np.eye(n_imu)
         self.rows = []
         self.feature_bases = []       # (3, 4) unobservable block of each SLAM feature, at its initialization
 
@@ -211,7 +219,8 @@ class ObservabilityRecorder:
         return np.vstack([N0, *self.feature_bases])
 
     def marginalize(self, slot):
-        keep = np.r_[0:15 + 6 * slot, 15 + 6 * slot + 6:len(self.T)]
+        c = self.n_imu + 6 * slot
+        keep = np.r_[0:c, c + 6:len(self.T)]
         self.T = self.T[keep]
 
     def update(self, H):
@@ -243,7 +252,19 @@ class MsckfFilter:
         self.t = self.t_chain = self._t_start = float(init.t)
         self.R, self.p, self.v = init.R_GI.copy(), init.p_GI.copy(), init.v_GI.copy()
         self.bg, self.ba = init.bg.copy(), init.ba.copy()
-        self.P = variant.initial_covariance(init, self.truth)
+        self.field = None
+        if self.opts["magnetometer"]:
+            if self.opts["slam_features"] > 0 or not self.opts["msckf"]:
+                raise ConfigError("the magnetometer is not combined with SLAM features yet")
+            from .field import FieldState
+            self.field = FieldState(self, dataset)
+            self.P = self.field.initial_covariance(init)
+            self.opts["zupt"].zupt = False      # a static frame would skip the array's samples
+        else:
+            self.P = variant.initial_covariance(init, self.truth)
+        self.n_imu = len(self.P)               # 15, or 18 with the field B
+        if recorder is not None:
+            recorder.start(self.n_imu)
         self.first = (self.R, self.p, self.v)
         self.clones: list[Clone] = []
         self.first_shift_total = np.zeros(3)     # every first-estimate shift so far (fejt)
@@ -267,12 +288,15 @@ class MsckfFilter:
     def propagate_to(self, t):
         t0 = time.perf_counter()
         ts, gyro, accel = self.imu.segment(self.t, t)
-        R, p, v, Phi_w, Q_w = interval(self.R, self.p, self.v, self.bg, self.ba, ts, gyro, accel,
-                                       self.gravity, self.noise)
-        # the transition chain starts where the last propagation ended (a static frame does not move it)
-        truth = (self.truth.state(self.t_chain), self.truth.state(t)) if self.truth else (None, None)
-        ends = Ends(t - self.t, self.gravity, (self.R, self.p, self.v), self.first, (R, p, v), *truth)
-        Phi, Q = self.variant.phi(Phi_w, Q_w, ends)
+        if self.field is not None:
+            R, p, v, Phi, Q = self.field.interval(ts, gyro, accel)
+        else:
+            R, p, v, Phi_w, Q_w = interval(self.R, self.p, self.v, self.bg, self.ba, ts, gyro, accel,
+                                           self.gravity, self.noise)
+            # the transition chain starts where the last propagation ended (a static frame does not move it)
+            truth = (self.truth.state(self.t_chain), self.truth.state(t)) if self.truth else (None, None)
+            ends = Ends(t - self.t, self.gravity, (self.R, self.p, self.v), self.first, (R, p, v), *truth)
+            Phi, Q = self.variant.phi(Phi_w, Q_w, ends)
         self.P = self._propagate_covariance(self.P, Phi, Q)
         self.R, self.p, self.v, self.t = R, p, v, float(t)
         self.first, self.t_chain = (R, p, v), float(t)
@@ -286,21 +310,22 @@ class MsckfFilter:
         interval for the MSCKF and decoupled features, O(l^2) for coupled ones.
         """
         coupling = self.slam.propagation_coupling(Phi, Q) if self.slam else None
-        PI = P[:15, :].copy()
-        P[:15, :] = Phi @ PI
+        k = len(Phi)                          # the IMU block, or its first 15 rows at a static frame
+        PI = P[:k, :].copy()
+        P[:k, :] = Phi @ PI
         if coupling is not None:
             f, Phi_fI, Q_fI, Q_ff = coupling
             P[f, :] += Phi_fI @ PI
-        PIc = P[:, :15].copy()
-        P[:, :15] = PIc @ Phi.T
-        P[:15, :15] += Q
-        rows = slice(0, 15)
+        PIc = P[:, :k].copy()
+        P[:, :k] = PIc @ Phi.T
+        P[:k, :k] += Q
+        rows = slice(0, k)
         if coupling is not None:
             P[:, f] += PIc @ Phi_fI.T
-            P[f, :15] += Q_fI
-            P[:15, f] += Q_fI.T
+            P[f, :k] += Q_fI
+            P[:k, f] += Q_fI.T
             P[np.ix_(f, f)] += Q_ff
-            rows = np.r_[0:15, f]
+            rows = np.r_[0:k, f]
         if self.slam is None or not self.slam.features:
             # the MSCKF state is small (and the right-invariant P0 is symmetric only to rounding)
             P = 0.5 * (P + P.T)
@@ -317,15 +342,16 @@ class MsckfFilter:
         if not self.recorder:
             return
         J = np.eye(n)
-        J[:15, :15] = Phi
+        k = len(Phi)
+        J[:k, :k] = Phi
         coupling = self.slam.propagation_coupling(Phi, Q) if self.slam else None
         if coupling is not None:
-            J[np.ix_(coupling[0], np.arange(15))] = coupling[1]
+            J[np.ix_(coupling[0], np.arange(k))] = coupling[1]
         self.recorder.transform(J)
 
     def augment(self):
         n = len(self.P)
-        at = 15 + 6 * len(self.clones)           # the new clone goes in before the SLAM features
+        at = self.n_imu + 6 * len(self.clones)   # the new clone goes in before the SLAM features
         order = np.r_[0:at, 0:6, at:n]
         self.P = self.P[np.ix_(order, order)]
         true = self.truth.state(self.t)[:2] if self.truth else (None, None)
@@ -337,7 +363,7 @@ class MsckfFilter:
     def marginalize_oldest(self):
         if self.slam:
             self.slam.reanchor(self.clones[0].id)
-        keep = np.r_[0:15, 21:len(self.P)]
+        keep = np.r_[0:self.n_imu, self.n_imu + 6:len(self.P)]
         self.P = self.P[np.ix_(keep, keep)]
         gone = self.clones.pop(0)
         for fid in [f for f, obs in self.tracks.items() if obs[0][0] == gone.id]:
@@ -411,10 +437,13 @@ class MsckfFilter:
 
     def _snapshot(self):
         feats = [ft.p for ft in self.slam.features] if self.slam else []
-        return (self.R, self.p, self.v, self.bg, self.ba, [(c.R, c.p) for c in self.clones], feats)
+        B = None if self.field is None else self.field.B
+        return (self.R, self.p, self.v, self.bg, self.ba, [(c.R, c.p) for c in self.clones], feats, B)
 
     def _restore(self, saved):
-        self.R, self.p, self.v, self.bg, self.ba, poses, feats = saved
+        self.R, self.p, self.v, self.bg, self.ba, poses, feats, B = saved
+        if self.field is not None:
+            self.field.B = B
         for c, (R, p) in zip(self.clones, poses):
             c.R, c.p = R, p
         for ft, p in zip(self.slam.features if self.slam else [], feats):
@@ -485,7 +514,7 @@ class MsckfFilter:
             Hf = H_f[oi].reshape(len(sel), 2 * m, 3)
             rr = r[oi].reshape(len(sel), 2 * m)
             Ho, ro = left_nullspace_project(Hx, Hf, rr)
-            cols = (15 + 6 * obs_slot[oi])[:, :, None] + np.arange(6)[None, None, :]
+            cols = (self.n_imu + 6 * obs_slot[oi])[:, :, None] + np.arange(6)[None, None, :]
             cols = cols.reshape(len(sel), 6 * m)
             if o.get("jacobian_noise"):
                 P_sub = self.P[cols[:, :, None], cols[:, None, :]]
@@ -540,10 +569,13 @@ class MsckfFilter:
         self.R, self.p, self.v = self.coords.inject_imu(self.R, self.p, self.v, dx[:15], R_c=self._coord_rotation())
         self.bg = self.bg + dx[9:12]
         self.ba = self.ba + dx[12:15]
+        if self.field is not None:
+            self.field.inject(dx)
         if self.slam:
             self.slam.inject(dx)      # before the clones move: an anchored feature's theta is its clone's
         for i, c in enumerate(self.clones):
-            c.R, c.p = self.coords.inject_clone(c.R, c.p, dx[15 + 6 * i:21 + 6 * i],
+            c0 = self.n_imu + 6 * i
+            c.R, c.p = self.coords.inject_clone(c.R, c.p, dx[c0:c0 + 6],
                                                 R_c=self.variant.coord_rotation(c.R, c.R_first))
 
     def _kalman(self, H, res, counter="updates", HP=None):
@@ -687,6 +719,8 @@ class MsckfFilter:
             self.update([fid for fid in self.tracks if fid not in seen])
             self.check()
             return
+        if self.field is not None:
+            self._field_updates(t)
         if t > self.t + 1e-12:
             self.propagate_to(t)
         self.augment()
@@ -713,6 +747,19 @@ class MsckfFilter:
         if full:
             self.marginalize_oldest()
         self.check()
+
+    def _field_updates(self, t):
+        """Propagate to each array sample up to frame t and update with its field."""
+        for k in self.field.sample_times(self.t, t):
+            t_k = float(self.field.fit.t[k])
+            if t_k > self.t + 1e-12:
+                self.propagate_to(t_k)
+            t0 = time.perf_counter()
+            H, r = self.field.update_rows(k)
+            if self.recorder:
+                self.recorder.update(H)
+            self._kalman(H, r, counter="mag_update_steps")
+            self.timings["update_s"] += time.perf_counter() - t0
 
     def _slam_step(self, slam_seen, seen, lost, spanning):
         """MSCKF update, then the SLAM features' update, marginalization and new features.
@@ -766,6 +813,9 @@ class MsckfFilter:
             counters.update(self.zupt.counts)
         if self.slam is not None:
             counters.update(self.slam.counts)
+        if self.field is not None:
+            counters.update(self.field.counts)
+            self.warnings.extend(w for w in self.field.warnings if w not in self.warnings)
         opts = {**self.opts, "zupt": self.opts["zupt"].as_dict()}
         info = {"counters": counters, "variant": self.variant.name, "warnings": list(self.warnings),
                 "error_coordinates": self.coords.name, "options": opts,
