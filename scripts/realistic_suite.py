@@ -42,8 +42,9 @@ sys.path.insert(0, str(REPO))
 
 from vins_graph import _threads  # noqa: E402,F401  (one BLAS thread per process)
 
-BUILTINS = ("circle", "sine3d", "figure8", "handheld")
-FILES = ("euroc_V1_01_easy", "udel_gore")
+from vins_graph.study.reproduce import BUILTIN_TRAJECTORIES as BUILTINS  # noqa: E402
+from vins_graph.study.reproduce import TRAJECTORY_FILES as FILES  # noqa: E402
+from vins_graph.study.reproduce import resolve_trajectories  # noqa: E402
 DEFAULT_DIR = REPO.parent / "shared" / "data" / "trajectories"
 SLAM_METHODS = ("ekf:dri_fej[slam_features=40]", "ekf:dri_sw[slam_features=40]", "ekf:ri[slam_features=40]")
 EKF_BOUNDED = ("ekf:fej2", "ekf:oc", "ekf:ri", "ekf:ideal") + SLAM_METHODS
@@ -77,24 +78,6 @@ def parse_args(argv=None):
     p.add_argument("--no-plots", action="store_true", help="tables only")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p.parse_args(argv)
-
-
-def resolve_trajectories(names, folder):
-    """(label, trajectory spec) for each name; a missing file is a ConfigError naming the option."""
-    from vins_graph.errors import ConfigError
-    out = []
-    for name in [n.strip() for n in names.split(",") if n.strip()]:
-        if name in BUILTINS:
-            out.append((name, name))
-            continue
-        path = Path(name)
-        if not path.suffix and not path.exists():
-            path = Path(folder) / f"{name}.txt"
-        if not path.is_file():
-            raise ConfigError(f"trajectory file {path} not found: pass --trajectory-dir DIR (the folder with "
-                              f"{', '.join(f + '.txt' for f in FILES)}) or leave {name} out of --trajectories")
-        out.append((path.stem, str(path)))
-    return out
 
 
 def default_methods():

@@ -224,14 +224,15 @@ def _mvins_observability(ds, variant_name):
 
 
 def test_mvins_observability(short):
-    """ri keeps the four unobservable directions through visual and magnetic updates; std sees yaw."""
-    ri = _mvins_observability(short, "ri")
-    assert ri.max() < 1e-6, ri
+    """ri and oc keep the four unobservable directions through visual and magnetic updates; std sees yaw."""
+    for name in ("ri", "oc"):
+        rel = _mvins_observability(short, name)
+        assert rel.max() < 1e-6, (name, rel)
     std = _mvins_observability(short, "std")
     assert std[0] > 1e-6 and std[1:].max() < 1e-6, std
 
 
-@pytest.mark.parametrize("variant", ["std", "ri"])
+@pytest.mark.parametrize("variant", ["std", "ri", "oc"])
 def test_mvins_world_transform_moves_estimates_exactly(mid, variant):
     init = resolve_initial(mid, RunConfig(init="draw"))
     R_w, t_w = SO3.exp([0, 0, -0.8]), np.array([-15.0, 35.0, 2.0])
@@ -243,11 +244,11 @@ def test_mvins_world_transform_moves_estimates_exactly(mid, variant):
 
 def test_mvins_ri_is_heading_invariant_and_std_is_not(mid):
     diff = {}
-    for v in ("std", "ri"):
+    for v in ("std", "ri", "oc"):
         a, b = (run_method(f"mvins:{v}", mid, RunConfig(init="draw", init_yaw_sigma_deg=s)).estimate
                 for s in (0.1, 30.0))
         diff[v] = np.abs(a.p_GI - b.p_GI).max()
-    assert diff["ri"] < 1e-6 and diff["std"] > 1e-4, diff
+    assert diff["ri"] < 1e-6 and diff["oc"] < 1e-6 and diff["std"] > 1e-4, diff
 
 
 def test_the_magnetometer_makes_the_msckf_more_accurate(mid):

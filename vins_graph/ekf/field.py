@@ -10,10 +10,13 @@ the B columns.
 
 Error coordinates follow the variant: world-frame (``std``: additive B) or
 right-invariant (``ri``: SE_3(3) on (R, v, p, B), ``xi_B = dB + [B]x theta``),
-so the yaw direction's B block is ``g x B`` or zero.  The variants that
-rewrite Phi's theta column from first estimates or the truth (fej, oc,
-ideal) do not yet cover the B rows, and SLAM features, whose coupled
-propagation assumes a 15-state IMU block, are not combined with it.
+so the yaw direction's B block is ``g x B`` or zero.  ``oc`` (OC-MI-MSCKF)
+is std with OC-EKF's minimal corrections: Phi's theta column, B row
+included, maps the yaw direction at the last propagated estimate onto the
+new one, and each field update's theta block is corrected so that
+``H N = 0`` at the propagated B.  fej and ideal do not cover the B rows
+yet, and SLAM features, whose coupled propagation assumes a 15-state IMU
+block, are not combined with the field.
 """
 from __future__ import annotations
 
@@ -25,7 +28,8 @@ from ..magnav.filter import FB, N_STATE, interval
 from ..magnetic import fit_field
 from .imu import TH
 
-SUPPORTED = ("std", "ri")
+SUPPORTED = ("std", "ri", "oc")
+UP = np.array([0.0, 0.0, 1.0])
 
 
 class FieldState:
@@ -41,7 +45,8 @@ class FieldState:
         self.f = filt
         self.fit = fit_field(dataset.mag, dataset.calibration.magnetometer)
         self.invariant = filt.coords.name == "right-invariant"
-        self.B = None
+        self.oc = filt.variant.name == "oc"
+        self.B = self.B_first = None          # B_first: the last propagated B (OC's basis)
         self.counts = {"mag_updates": 0, "mag_skipped_saturated": self.fit.skipped_saturated,
                        "mag_skipped_ill_conditioned": self.fit.skipped_ill_conditioned}
         self.warnings = list(self.fit.warnings)
@@ -73,7 +78,8 @@ class FieldState:
 
     def initial_covariance(self, init):
         """B from the fit at the start, ``B = R B^I``; its errors from the rotation's and the fit's."""
-        self.B = init.R_GI @ self._interp(init.t, self.fit.B_I)
+        self.B = self.B_first = init.R_GI @ self._interp(init.t, self.fit.B_I)
+        self.next_k = int(np.searchsorted(self.fit.t, init.t + 1e-9))    # the next sample to update with
         J = np.eye(N_STATE)[:, :15].copy()
         J[FB, TH] = -SO3.hat(self.B)             # dB = -[B]x theta + R n_B
         Pw = J @ init.P0 @ J.T
@@ -83,11 +89,6 @@ class FieldState:
 
     # ------------------------------------------------------------ propagation and update
 
-    def sample_times(self, t0, t1):
-        """Array sample indices in (t0, t1]."""
-        f = self.fit
-        return range(int(np.searchsorted(f.t, t0 + 1e-9)), int(np.searchsorted(f.t, t1 + 1e-9)))
-
     def interval(self, ts, gyro, accel):
         """Propagate (R, p, v, B) over ``ts``: the end state and Phi, Q in the filter's coordinates."""
         f, filt = self.fit, self.f
@@ -96,7 +97,9 @@ class FieldState:
         M0 = self.state_map(filt.p, filt.v, self.B)
         R, p, v, B, Phi_w, Q_w = interval((filt.R, filt.p, filt.v, filt.bg, filt.ba, self.B), ts, gyro, accel,
                                           G_a, G_b, C_g, filt.gravity, filt.noise)
-        self.B = B
+        if self.oc:
+            Phi_w = _oc_transition(Phi_w, _yaw(filt.first[1], filt.first[2], self.B_first), _yaw(p, v, B))
+        self.B = self.B_first = B
         M1 = self.state_map(p, v, B)
         return R, p, v, M1 @ Phi_w @ np.linalg.inv(M0), M1 @ Q_w @ M1.T
 
@@ -108,6 +111,10 @@ class FieldState:
         H_w = np.zeros((3, N_STATE))
         H_w[:, TH] = filt.R.T @ SO3.hat(self.B)
         H_w[:, FB] = filt.R.T
+        if self.oc:
+            # H N = 0 with N at the propagated estimate: H_th g = -H_B (g x B_first), minimally
+            w = -H_w[:, FB] @ np.cross(UP, self.B_first)
+            H_w[:, TH] -= np.outer(H_w[:, TH] @ UP - w, UP)
         H = np.zeros((3, len(filt.P)))
         H[:, :N_STATE] = H_w @ np.linalg.inv(self.state_map(filt.p, filt.v, self.B))
         r = self.fit.B_I[k] - filt.R.T @ self.B
@@ -120,3 +127,23 @@ class FieldState:
         if not self.invariant:
             N[:, 0] = np.cross([0.0, 0.0, 1.0], self.B)
         return N
+
+
+def _yaw(p, v, B):
+    """The yaw direction of the 18-state IMU block in world-frame error."""
+    n = np.zeros(N_STATE)
+    n[TH], n[3:6], n[6:9], n[FB] = UP, np.cross(UP, p), np.cross(UP, v), np.cross(UP, B)
+    return n
+
+
+def _oc_transition(Phi, n0, n1):
+    """OC-EKF's minimal correction of Phi's theta column so that Phi n0 = n1 (Hesch et al.).
+
+    Row block by row block: ``A* = A - (A g - w) g^T / (g^T g)`` with ``w`` what the other columns
+    leave for the theta column; the theta rows hold already (Phi_theta,theta = I)."""
+    Phi = Phi.copy()
+    for rows in (slice(3, 6), slice(6, 9), FB):
+        w = n1[rows] - Phi[rows, 3:] @ n0[3:]
+        A = Phi[rows, TH]
+        Phi[rows, TH] = A - np.outer(A @ UP - w, UP)
+    return Phi

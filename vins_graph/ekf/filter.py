@@ -41,6 +41,10 @@ Options (``RunConfig.options``)
                       default 0: a pure MSCKF)
     msckf             false: no MSCKF update; every track that spans the window enters the state
                       (EKF V-SLAM; no cap unless slam_features is set) and shorter ones are dropped
+    magnetometer      the magnetometer array's field in the state (:mod:`vins_graph.ekf.field`;
+                      ``mvins:*`` sets it)
+    vision_after_s    ignore the camera for this long after the start (default 0; the magneto-inertial
+                      start of Caruso et al.'s Figs. 1-2)
 
 Static frames (:mod:`vins_graph.zupt`): when a frame passes the zero-velocity
 tests against the newest clone, the filter neither propagates the mean nor
@@ -77,7 +81,7 @@ from .variants import Ends
 DEFAULTS = {"clones": 11, "max_imu_gap_s": 0.05, "chi2_gate": 0.95, "min_track": 2, "min_parallax_deg": 0.5,
             "min_depth_m": 0.1, "max_depth_m": 200.0, "pixel_noise_px": None, "triangulation_iterations": 10,
             "update_iterations": 1, "lost_s": 3.0, "jacobian_noise": False, "slam_features": 0, "msckf": True,
-            "magnetometer": False}
+            "magnetometer": False, "vision_after_s": 0.0}
 COUNTERS = ("features_updated", "skipped_short_track", "skipped_poor_parallax", "skipped_triangulation",
             "skipped_chi2", "observations_nan", "frames_without_features", "frames_before_start",
             "frames_after_imu", "imu_gaps", "updates", "compressed_updates", "zupt_updates")
@@ -100,7 +104,8 @@ def parse_options(options):
         if isinstance(L, bool) or not float(L).is_integer():
             raise ConfigError(f"ekf option slam_features must be a whole number >= 0, got {L!r}")
         opts["slam_features"] = int(L)
-        for key in ("max_imu_gap_s", "chi2_gate", "min_parallax_deg", "min_depth_m", "max_depth_m", "lost_s"):
+        for key in ("max_imu_gap_s", "chi2_gate", "min_parallax_deg", "min_depth_m", "max_depth_m", "lost_s",
+                    "vision_after_s"):
             opts[key] = float(opts[key])
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"bad ekf option value ({exc})") from None
@@ -720,10 +725,14 @@ class MsckfFilter:
             self.check()
             return
         if self.field is not None:
-            self._field_updates(t)
+            self._field_updates(t, inclusive=False)
         if t > self.t + 1e-12:
             self.propagate_to(t)
         self.augment()
+        if self.field is not None:
+            # the sample at the frame itself after the clone, so that the clone's first estimate is the
+            # propagated pose (OC's and FEJ's chain), as without the field
+            self._field_updates(t)
         if len(ids) == 0:
             self.counters["frames_without_features"] += 1
         clone_id = self.clones[-1].id
@@ -748,10 +757,14 @@ class MsckfFilter:
             self.marginalize_oldest()
         self.check()
 
-    def _field_updates(self, t):
-        """Propagate to each array sample up to frame t and update with its field."""
-        for k in self.field.sample_times(self.t, t):
-            t_k = float(self.field.fit.t[k])
+    def _field_updates(self, t, inclusive=True):
+        """Propagate to each array sample before frame t (and at t if ``inclusive``) and update with it."""
+        times = self.field.fit.t
+        while self.field.next_k < len(times):
+            k = self.field.next_k
+            t_k = float(times[k])
+            if t_k > t + 1e-9 or (not inclusive and t_k > t - 1e-9):
+                break
             if t_k > self.t + 1e-12:
                 self.propagate_to(t_k)
             t0 = time.perf_counter()
@@ -760,6 +773,7 @@ class MsckfFilter:
                 self.recorder.update(H)
             self._kalman(H, r, counter="mag_update_steps")
             self.timings["update_s"] += time.perf_counter() - t0
+            self.field.next_k += 1
 
     def _slam_step(self, slam_seen, seen, lost, spanning):
         """MSCKF update, then the SLAM features' update, marginalization and new features.
@@ -800,6 +814,9 @@ class MsckfFilter:
                 self.counters["frames_after_imu"] += 1
                 continue
             ids, uv = self._clean(t, ids, uv)
+            if t < self._t_start + self.opts["vision_after_s"] - 1e-9:
+                self.counters["frames_before_vision"] = self.counters.get("frames_before_vision", 0) + 1
+                ids, uv = ids[:0], uv[:0]
             self.step(t, ids, uv)
             rows.append((self.t, self.R, self.p, self.v, self.bg, self.ba, self.pose_covariance()))
         if not rows:

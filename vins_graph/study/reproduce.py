@@ -5,6 +5,30 @@ import time
 from pathlib import Path
 
 
+BUILTIN_TRAJECTORIES = ("circle", "sine3d", "figure8", "handheld")
+TRAJECTORY_FILES = ("euroc_V1_01_easy", "udel_gore")
+
+
+def resolve_trajectories(names, folder):
+    """(label, trajectory spec) for each comma-separated name: a built-in, a file name in ``folder``
+    (``NAME.txt``) or a path; a missing file is a ConfigError naming the option to pass another."""
+    from ..errors import ConfigError
+    out = []
+    for name in [n.strip() for n in names.split(",") if n.strip()]:
+        if name in BUILTIN_TRAJECTORIES:
+            out.append((name, name))
+            continue
+        path = Path(name)
+        if not path.suffix and not path.exists():
+            path = Path(folder) / f"{name}.txt"
+        if not path.is_file():
+            raise ConfigError(f"trajectory file {path} not found: pass --trajectory-dir DIR (the folder with "
+                              f"{', '.join(f + '.txt' for f in TRAJECTORY_FILES)}) or leave {name} out of "
+                              "--trajectories")
+        out.append((path.stem, str(path)))
+    return out
+
+
 def reproduction_parser(description, *, out, runs, duration, methods):
     """The arguments every reproduction script takes; ``runs`` is (default, the thesis' count)."""
     import argparse

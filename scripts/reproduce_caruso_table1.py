@@ -1,0 +1,154 @@
+"""Caruso et al. (CDC 2019) Table I: final drift of the MI-MSCKF variants at a small and a large initial heading sigma.
+
+Five analogues of the paper's Traj1-5 (its real recordings are not public):
+the built-in ``circle``, ``figure8`` and ``sine3d`` (60 s) and the
+``udel_gore`` and ``euroc_V1_01_easy`` trajectory files (whole), each in the
+simulated ``dipoles`` scene.  Every filter starts at the true state (so at
+the true heading) with an initial heading sigma of 0.1 deg, and again of
+30 deg (the paper's LCOV rows).  Reported: the final translational drift
+(% of the path length) and the final angular drift (deg), unaligned.
+
+Checked (the issue's must-shows):
+
+* for ``mvins:ri`` (and ``mvins:oc`` once registered) the LCOV rows equal the
+  normal rows to 1e-6;
+* for ``mvins:std`` the LCOV angular drift is larger on most trajectories.
+
+The paper's numbers (data/caruso_mimsckf_table1.csv) are printed beside
+ours; they come from other trajectories and sensors, so only their pattern
+compares.  The paper also finds RI no better than MI-MSCKF at the small sigma.
+
+    python scripts/reproduce_caruso_table1.py --out caruso_table1 [--trajectories ...] [--jobs 2]
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import vins_graph._threads  # noqa: E402,F401  (one BLAS thread per process)
+
+TRAJECTORIES = ("circle", "figure8", "sine3d", "udel_gore", "euroc_V1_01_easy")
+METHODS = ("mvins:std", "mvins:ri", "mvins:oc")
+PAPER_FILTERS = {"mvins:std": "mi-msckf", "mvins:ri": "ri-mi-msckf", "mvins:oc": "oc-mi-msckf"}
+SIGMAS = (0.1, 30.0)
+PUBLISHED = REPO / "data" / "caruso_mimsckf_table1.csv"
+DEFAULT_DIR = REPO.parent / "shared" / "data" / "trajectories"
+
+
+def one_run(label, spec, duration, seed, method, sigma):
+    import numpy as np
+    from vins_graph.estimators import RunConfig, run_method
+    from vins_graph.eval.metrics import path_length
+    from vins_graph.sim import SimConfig, simulate
+    ds = simulate(SimConfig(trajectory=spec, duration=duration, seed=seed, mag_scene="dipoles"))
+    est = run_method(method, ds, RunConfig(init="truth", init_yaw_sigma_deg=sigma)).estimate
+    gt = ds.groundtruth.at(est.t)
+    from scipy.spatial.transform import Rotation
+    R_err = Rotation.from_quat(gt.q_GI[-1]) * Rotation.from_quat(est.q_GI[-1]).inv()
+    length = float(path_length(gt.p_GI)[-1])
+    return {"trajectory": label, "method": method, "sigma_deg": sigma, "path_m": length,
+            "duration_s": float(est.t[-1] - est.t[0]),
+            "drift_pct": float(100 * np.linalg.norm(est.p_GI[-1] - gt.p_GI[-1]) / length),
+            "drift_deg": float(np.degrees(R_err.magnitude())), "p_end": est.p_GI[-1].tolist()}
+
+
+def read_published(path=PUBLISHED):
+    rows = [r for r in csv.reader(line for line in path.read_text().splitlines() if not line.startswith("#"))]
+    head, body = rows[0], rows[1:]
+    out = {}
+    for r in body:
+        d = dict(zip(head, r))
+        out[(d["filter"], d["lcov"] == "1")] = [(float(d[f"traj{i}_pct"]), float(d[f"traj{i}_deg"]))
+                                                for i in range(1, 6)]
+    return out
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--out", default="caruso_table1")
+    p.add_argument("--trajectories", default=",".join(TRAJECTORIES),
+                   help="built-in names, names of files in --trajectory-dir, or paths (Traj1-5 in this order)")
+    p.add_argument("--trajectory-dir", default=str(DEFAULT_DIR))
+    p.add_argument("--duration", type=float, default=60.0, help="seconds of the built-ins (files run whole)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--methods", default=",".join(METHODS))
+    p.add_argument("--jobs", type=int, default=1)
+    p.add_argument("--quiet", action="store_true")
+    args = p.parse_args(argv)
+    from vins_graph.errors import VinsGraphError
+    try:
+        return _run(args)
+    except VinsGraphError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _run(args):
+    import numpy as np
+    from vins_graph.estimators import split_registered
+    from vins_graph.io import write_json
+    from vins_graph.study.reproduce import BUILTIN_TRAJECTORIES, resolve_trajectories
+    trajectories = resolve_trajectories(args.trajectories, args.trajectory_dir)
+    methods, missing = split_registered([m for m in args.methods.split(",") if m])
+    jobs = [(label, spec, args.duration if label in BUILTIN_TRAJECTORIES else None, args.seed, m, s)
+            for label, spec in trajectories for m in methods for s in SIGMAS]
+    if args.jobs > 1:
+        with ProcessPoolExecutor(args.jobs) as pool:
+            rows = list(pool.map(one_run, *zip(*jobs)))
+    else:
+        rows = [one_run(*j) for j in jobs]
+    res = {(r["trajectory"], r["method"], r["sigma_deg"]): r for r in rows}
+    published = read_published()
+    labels = [lab for lab, _ in trajectories]
+    lines = ["## Caruso Table I analogue: final drift, % of path length / deg, unaligned, dipoles scene, "
+             f"seed {args.seed}", "",
+             "| filter | " + " | ".join(f"Traj{i + 1} {lab} ({res[(lab, methods[0], SIGMAS[0])]['path_m']:.0f} m)"
+                                       for i, lab in enumerate(labels)) + " |",
+             "|---|" + "---|" * len(labels)]
+    for m in methods:
+        for s in SIGMAS:
+            name = f"`{m}`" + (" LCOV" if s > 1 else "")
+            cells = [f"{res[(lab, m, s)]['drift_pct']:.3f} / {res[(lab, m, s)]['drift_deg']:.3f}" for lab in labels]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+            paper = published.get((PAPER_FILTERS.get(m), s > 1))
+            if paper:
+                lines.append(f"| paper {PAPER_FILTERS[m]}" + (" LCOV" if s > 1 else "") + " | "
+                             + " | ".join(f"{a:.2f} / {b:.2f}" for a, b in paper[:len(labels)]) + " |")
+    checks = []
+    for m in methods:
+        if m.endswith(":std"):
+            larger = sum(res[(lab, m, SIGMAS[1])]["drift_deg"] > res[(lab, m, SIGMAS[0])]["drift_deg"]
+                         for lab in labels)
+            checks.append((m, f"LCOV angular drift larger on most trajectories ({larger} of {len(labels)})",
+                           larger > len(labels) / 2))
+        else:
+            diff = max(float(np.abs(np.subtract(res[(lab, m, SIGMAS[1])]["p_end"], res[(lab, m, SIGMAS[0])]["p_end"]))
+                             .max()) for lab in labels)
+            ddeg = max(abs(res[(lab, m, SIGMAS[1])]["drift_deg"] - res[(lab, m, SIGMAS[0])]["drift_deg"])
+                       for lab in labels)
+            checks.append((m, f"LCOV rows equal the normal rows to 1e-6 (final position {diff:.2g} m, "
+                              f"angle {ddeg:.2g} deg)", diff < 1e-6 and ddeg < 1e-6))
+    lines += ["", f"{sum(c[2] for c in checks)} of {len(checks)} checks pass"]
+    lines += [f"- [{'x' if ok else ' '}] {m}: {what}" for m, what, ok in checks]
+    if missing:
+        lines.append(f"not registered here (skipped): {', '.join(missing)}")
+    lines.append("Ours: simulated trajectories, 8-sensor array in a simulated field, no calibration online; the "
+                 "paper's: real recordings.  Compare the pattern, not the values.")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "report.md").write_text(text)
+    write_json(out / "table1.json", {"rows": rows, "checks": [list(c) for c in checks]})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
