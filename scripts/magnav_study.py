@@ -62,7 +62,7 @@ def uniform_check(trajectory, duration, seed):
     return out
 
 
-def main(argv=None):
+def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--out", default="magnav_out", help="output folder (one study per trajectory)")
@@ -72,13 +72,12 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=3000)
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--quiet", action="store_true")
-    args = p.parse_args(argv)
-    from vins_graph.errors import VinsGraphError
-    try:
-        return _run(args)
-    except VinsGraphError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    from vins_graph.cli.common import script_main
+    return script_main("magnav_study", parse_args, _run, argv)
 
 
 def _run(args):

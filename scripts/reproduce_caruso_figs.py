@@ -46,7 +46,7 @@ def one_run(method, sigma, trajectory, duration, seed, vision_after):
     return method, sigma, np.asarray(est.t), np.asarray(est.p_GI[:, 0]), np.sqrt(est.cov[:, 2, 2])
 
 
-def main(argv=None):
+def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--out", default="caruso_figs")
@@ -57,13 +57,12 @@ def main(argv=None):
     p.add_argument("--methods", default=",".join(METHODS))
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--quiet", action="store_true")
-    args = p.parse_args(argv)
-    from vins_graph.errors import VinsGraphError
-    try:
-        return _run(args)
-    except VinsGraphError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    from vins_graph.cli.common import script_main
+    return script_main("reproduce_caruso_figs", parse_args, _run, argv)
 
 
 def _run(args):

@@ -18,6 +18,11 @@ The paper's numbers (data/caruso_mimsckf_table1.csv) are printed beside
 ours; they come from other trajectories and sensors, so only their pattern
 compares.  The paper also finds RI no better than MI-MSCKF at the small sigma.
 
+Then Fig. 4's analogue: ``--fig4-runs`` runs (10) of Traj1 at the small
+sigma, seeds SEED..; the final-time NEES of position and heading averaged
+over the runs, and the spread of the final positions (the paper: RI slightly
+more consistent than OC, std's final positions more scattered).
+
     python scripts/reproduce_caruso_table1.py --out caruso_table1 [--trajectories ...] [--jobs 2]
 """
 from __future__ import annotations
@@ -58,6 +63,47 @@ def one_run(label, spec, duration, seed, method, sigma):
             "drift_deg": float(np.degrees(R_err.magnitude())), "p_end": est.p_GI[-1].tolist()}
 
 
+def fig4_run(spec, duration, seed, method, sigma):
+    """Final-time errors and covariance of one run (Fig. 4)."""
+    import numpy as np
+    from vins_graph.estimators import RunConfig, run_method
+    from vins_graph.eval.metrics import pose_errors
+    from vins_graph.sim import SimConfig, simulate
+    from scipy.spatial.transform import Rotation
+    ds = simulate(SimConfig(trajectory=spec, duration=duration, seed=seed, mag_scene="dipoles"))
+    est = run_method(method, ds, RunConfig(init="truth", init_yaw_sigma_deg=sigma)).estimate
+    gt = ds.groundtruth.at(est.t[-1:])
+    theta, dp = pose_errors(Rotation.from_quat(gt.q_GI), gt.p_GI, Rotation.from_quat(est.q_GI[-1:]), est.p_GI[-1:])
+    P = est.cov[-1]
+    return {"method": method, "seed": seed, "p_end": est.p_GI[-1].tolist(),
+            "nees_pos": float(dp[0] @ np.linalg.solve(P[3:6, 3:6], dp[0])),
+            "nees_heading": float(theta[0, 2] ** 2 / P[2, 2])}
+
+
+def fig4(label, spec, duration, seed, methods, runs, jobs):
+    """Caruso Fig. 4: ``runs`` runs of Traj1 at the small sigma; final NEES and the final positions' spread."""
+    import numpy as np
+    tasks = [(spec, duration, seed + i, m, SIGMAS[0]) for m in methods for i in range(runs)]
+    if jobs > 1:
+        with ProcessPoolExecutor(jobs) as pool:
+            rows = list(pool.map(fig4_run, *zip(*tasks)))
+    else:
+        rows = [fig4_run(*t) for t in tasks]
+    out = {}
+    for m in methods:
+        mine = [r for r in rows if r["method"] == m]
+        ends = np.array([r["p_end"] for r in mine])
+        out[m] = {"nees_pos_final": float(np.mean([r["nees_pos"] for r in mine])),
+                  "nees_heading_final": float(np.mean([r["nees_heading"] for r in mine])),
+                  "final_position_spread_m": float(np.sqrt(np.trace(np.cov(ends.T))))}
+    lines = [f"### Fig. 4 analogue: {runs} runs of Traj1 ({label}), initial heading sigma {SIGMAS[0]:g} deg", "",
+             "| filter | final NEES position (3 dof) | final NEES heading (1 dof) | spread of the final positions (m) |",
+             "|---|---|---|---|"]
+    lines += [f"| `{m}` | {v['nees_pos_final']:.2f} | {v['nees_heading_final']:.2f} | {v['final_position_spread_m']:.3f} |"
+              for m, v in out.items()]
+    return out, lines
+
+
 def read_published(path=PUBLISHED):
     rows = [r for r in csv.reader(line for line in path.read_text().splitlines() if not line.startswith("#"))]
     head, body = rows[0], rows[1:]
@@ -69,7 +115,7 @@ def read_published(path=PUBLISHED):
     return out
 
 
-def main(argv=None):
+def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--out", default="caruso_table1")
@@ -79,15 +125,15 @@ def main(argv=None):
     p.add_argument("--duration", type=float, default=60.0, help="seconds of the built-ins (files run whole)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--methods", default=",".join(METHODS))
+    p.add_argument("--fig4-runs", type=int, default=10, help="runs of the Fig. 4 analogue (0: skip it)")
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--quiet", action="store_true")
-    args = p.parse_args(argv)
-    from vins_graph.errors import VinsGraphError
-    try:
-        return _run(args)
-    except VinsGraphError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    from vins_graph.cli.common import script_main
+    return script_main("reproduce_caruso_table1", parse_args, _run, argv)
 
 
 def _run(args):
@@ -141,12 +187,18 @@ def _run(args):
         lines.append(f"not registered here (skipped): {', '.join(missing)}")
     lines.append("Ours: simulated trajectories, 8-sensor array in a simulated field, no calibration online; the "
                  "paper's: real recordings.  Compare the pattern, not the values.")
+    fig4_out = None
+    if args.fig4_runs > 0:
+        label, spec = trajectories[0]
+        fig4_out, fig4_lines = fig4(label, spec, args.duration if label in BUILTIN_TRAJECTORIES else None,
+                                    args.seed, methods, args.fig4_runs, args.jobs)
+        lines += ["", *fig4_lines]
     text = "\n".join(lines) + "\n"
     print(text)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.md").write_text(text)
-    write_json(out / "table1.json", {"rows": rows, "checks": [list(c) for c in checks]})
+    write_json(out / "table1.json", {"rows": rows, "checks": [list(c) for c in checks], "fig4": fig4_out})
     return 0
 
 

@@ -78,6 +78,14 @@ STEPS = [
     ("magnav_study", "magneto-inertial EKF mi:std / mi:ri, 20 runs x 60 s of circle, figure8 and sine3d in the "
      "dipole scene: NEES band, heading invariance, the uniform field (issue 17)",
      ["--out", "{dir}", "--jobs", "{jobs}", "--quiet"]),
+    ("montecarlo:mvins", "the MSCKF with and without the magnetometer array and the magneto-inertial EKF, "
+     "20 runs of the 60 s circle in the dipole scene: ATE and NEES (issue 17)",
+     ["--out", "{dir}", "--jobs", "{jobs}", "--quiet", "--runs", "20", "--duration", "60", "--seed", "4000",
+      "--sim", "mag_scene=dipoles", "--methods", "mvins:std,mvins:ri,mvins:oc,mi:std,mi:ri,ekf:std,ekf:ri,ekf:oc"]),
+    ("reproduce_caruso_table1", "Caruso et al. Table I and Fig. 4 analogues: final drift at 0.1 and 30 deg "
+     "initial heading sigma on five trajectories (issue 17)", ["--out", "{dir}", "--jobs", "{jobs}"]),
+    ("reproduce_caruso_figs", "Caruso et al. Figs. 1-2: heading sigma and x for five initial heading sigmas "
+     "(issue 17)", ["--out", "{dir}", "--jobs", "{jobs}"]),
     ("euroc_table", "EuRoC V1_01_easy accuracy table and heading invariance (issue 6)",
      ["--json", "{dir}/euroc_table.json", "--markdown", "{dir}/report.md", "--heading-check"]),
     ("bench_ekf", "MSCKF timing benchmark (issue 3)", ["--out", "{dir}", "--jobs", "{jobs}"]),

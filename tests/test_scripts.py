@@ -215,3 +215,27 @@ def test_magnav_study_reports_its_checks(tmp_path):
     checks = {what: ok for _, what, ok in d["checks"]}
     assert checks["earth: velocity reported unobservable"] and checks["mi:ri heading invariant (1e-6 m)"]
     assert f"{sum(checks.values())} of {len(checks)} checks pass" in proc.stdout
+
+
+def test_reproduce_caruso_figs_and_table1_check_invariance(tmp_path):
+    import json
+
+    import matplotlib.image
+    out = tmp_path / "figs"
+    proc = run_script("reproduce_caruso_figs.py", "--out", out, "--duration", 8, "--methods", "mvins:std,mvins:ri")
+    assert proc.returncode == 0, proc.stderr
+    d = json.loads((out / "figs.json").read_text())
+    ri, std = d["summary"]["mvins:ri"], d["summary"]["mvins:std"]
+    assert max(v["x_difference_to_0.1deg_m"] for v in ri.values()) < 1e-6
+    assert max(v["x_difference_to_0.1deg_m"] for v in std.values()) > 1e-3
+    assert matplotlib.image.imread(out / "fig_1_2.png").std() > 0.01
+    out = tmp_path / "table1"
+    proc = run_script("reproduce_caruso_table1.py", "--out", out, "--trajectories", "circle", "--duration", 6,
+                      "--fig4-runs", 2, "--methods", "mvins:std,mvins:ri")
+    assert proc.returncode == 0, proc.stderr
+    d = json.loads((out / "table1.json").read_text())
+    rows = {(r["method"], r["sigma_deg"]): r for r in d["rows"]}
+    assert abs(rows[("mvins:ri", 30.0)]["drift_pct"] - rows[("mvins:ri", 0.1)]["drift_pct"]) < 1e-6
+    assert "| paper mi-msckf LCOV | 0.33 / 2.58 |" in proc.stdout
+    assert set(d["fig4"]) == {"mvins:std", "mvins:ri"} and d["fig4"]["mvins:ri"]["final_position_spread_m"] > 0
+    assert run_script("reproduce_caruso_table1.py", "--out", out, "--trajectories", "nope").returncode == 2

@@ -310,10 +310,11 @@ def _plain(obj):
 
 # ---------------------------------------------------------------- reading
 
-def read_calibration(path):
+def read_yaml_mapping(path, missing="file not found"):
+    """A YAML file that must hold a mapping; problems are DatasetErrors naming the file (and line)."""
     path = Path(path)
     if not path.is_file():
-        raise DatasetError(path, "file not found")
+        raise DatasetError(path, missing)
     try:
         d = yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
@@ -321,6 +322,11 @@ def read_calibration(path):
         raise DatasetError(path, "malformed YAML", row=None if line is None else line + 1) from None
     if not isinstance(d, dict):
         raise DatasetError(path, "expected a YAML mapping")
+    return d
+
+
+def read_calibration(path):
+    d = read_yaml_mapping(path)
     return Calibration.from_dict(d, path), d
 
 

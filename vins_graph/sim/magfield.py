@@ -112,15 +112,10 @@ def dipole_scene(rng, path_G, n=DIPOLES, moment=DIPOLE_MOMENT, distance=DIPOLE_D
 
 def read_scene(path) -> MagScene:
     """A scene file (see the module docs); problems name the file."""
+    from ..io.dataset import read_yaml_mapping
     path = Path(path)
-    if not path.is_file():
-        raise DatasetError(path, "magnetic scene file not found (use --mag-scene earth, dipoles or a file)")
-    try:
-        d = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        line = getattr(getattr(exc, "problem_mark", None), "line", None)
-        raise DatasetError(path, "malformed YAML", row=None if line is None else line + 1) from None
-    if not isinstance(d, dict) or "earth_uT" not in d:
+    d = read_yaml_mapping(path, "magnetic scene file not found (use --mag-scene earth, dipoles or a file)")
+    if "earth_uT" not in d:
         raise DatasetError(path, "expected a mapping with earth_uT (and optionally dipoles)")
     try:
         earth = np.array(d["earth_uT"], dtype=float)
