@@ -49,7 +49,7 @@ def _result(sm, opts, **extra_info):
         counters.update(detector.counts)
     options = {k: v for k, v in vars(opts).items() if k not in ("extra", "zupt")}
     options.update(opts.zupt.as_dict())
-    info = {"options": options, "counters": counters,
+    info = {"options": options, "counters": counters, "warnings": list(getattr(sm, "warnings", [])),
             "timing": _timing_summary(sm.timing), "keyframes": len(sm.online), **extra_info}
     smoothed = rows_to_estimate([sm.smoothed[k] for k in sorted(sm.smoothed)])
     return RunResult(rows_to_estimate(sm.online), info, extra={"estimate_smoothed": smoothed})

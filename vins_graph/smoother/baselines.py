@@ -68,6 +68,9 @@ def initial_prior_factor(initial, nullspace_free=False):
 
 class GtsamFixedLag:
     def __init__(self, dataset, initial, variant, opts):
+        if opts.magnetometer:
+            from ..errors import ConfigError
+            raise ConfigError(f"gtsam:{variant} does not take the magnetometer yet (smoother:* does)")
         self.variant, self.opts = variant, opts
         self.ds, self.initial, self.origin = anchored(dataset, initial)
         dataset, initial = self.ds, self.initial

@@ -28,7 +28,9 @@ One smoother, five strategies (chosen by name):
                ``xi = Log(X X_ref^-1)`` of each keyframe (biases additive) with
                Jacobian ``M(X)`` (:mod:`factors.invariant_prior`), so its
                unobservable directions are the same at every estimate; the
-               other factors are relinearized at the current estimate.
+               other factors are relinearized at the current estimate.  With the
+               magnetometer the keyframe's field M joins the group (SE_3(3)):
+               ``xi_M = Jl^-1 (M - R R_ref^T M_ref)``, so yaw stays ``(g, 0, ...)``.
 
 A prior is ``cost(x) = 1/2 d^T H d + g^T d`` with ``d = local(x_ref, x)``;
 its Gauss-Newton contribution at x is ``J^T H J`` and ``J^T (g + H d)`` with
@@ -60,7 +62,7 @@ def gtsam_local(key, ref, cur):
     kind = key_kind(key)
     if kind == "x":
         return ref.atPose3(key).localCoordinates(cur.atPose3(key))
-    if kind == "v":
+    if kind in ("v", "m"):
         return cur.atVector(key) - ref.atVector(key)
     return cur.atConstantBias(key).vector() - ref.atConstantBias(key).vector()
 
@@ -77,7 +79,7 @@ def nullspace_gtsam(values, keys):
             N[o + 3:o + 6, 0:3] = R_T                        # p + R rho = p + e_i
             N[o:o + 3, 3] = R_T @ UP_G                       # R Exp(omega) = Exp(g) R
             N[o + 3:o + 6, 3] = R_T @ (_UP_HAT @ T.translation())
-        elif kind == "v":
+        elif kind in ("v", "m"):                               # velocity and the world field rotate
             N[o:o + 3, 3] = _UP_HAT @ values.atVector(key)
         o += key_dim(key)
     return N
@@ -213,18 +215,20 @@ class InvariantMode(PriorMode):
             kinds = [_kind(key) for key in keys]
             pose = {k: off for (kind, k), off in zip(kinds, offsets) if kind == "x"}
             vel = {k: off for (kind, k), off in zip(kinds, offsets) if kind == "v"}
-            if set(vel) - set(pose):
-                raise ValueError("invariant prior on a velocity without its pose")
+            mag = {k: off for (kind, k), off in zip(kinds, offsets) if kind == "m"}
+            if (set(vel) | set(mag)) - set(pose):
+                raise ValueError("invariant prior on a velocity or field without its pose")
             frames = sorted(pose, key=lambda k: pose[k])
             bias = [off for (kind, _), off in zip(kinds, offsets) if kind == "b"]
             self._layouts[key_t] = (o, frames, np.array([pose[k] for k in frames], dtype=int),
                                     np.array([vel.get(k, -1) for k in frames], dtype=int),
                                     [keys[i] for i, (kind, _) in enumerate(kinds) if kind == "b"],
-                                    np.array(bias, dtype=int))
+                                    np.array(bias, dtype=int),
+                                    np.array([mag.get(k, -1) for k in frames], dtype=int))
         return self._layouts[key_t]
 
     def local(self, keys, ref, cur):
-        dim, frames, xo, vo, bkeys, bo = self._layout(keys)
+        dim, frames, xo, vo, bkeys, bo, mo = self._layout(keys)
         d, J = np.zeros(dim), np.zeros((dim, dim))
         if frames:
             xs = [gtsam.symbol("x", k) for k in frames]
@@ -257,6 +261,14 @@ class InvariantMode(PriorMode):
                 d[vo[w][:, None] + r3] = xi_v[w]
                 J[vr, xo[w][:, None, None] + r3[None, :]] = SO3.hat_batch(v[w]) @ R[w]
                 J[vr, vo[w][:, None, None] + r3[None, :]] = np.eye(3)
+            for i in np.flatnonzero(mo >= 0):
+                # the field shares the keyframe's group (SE_3(3)): M = Exp(xi_th) M0 + Jl xi_M
+                Mk = cur.atVector(gtsam.symbol("m", frames[i]))
+                M0 = ref.atVector(gtsam.symbol("m", frames[i]))
+                o = mo[i]
+                d[o:o + 3] = Ji[i] @ (Mk - R_E[i] @ M0)
+                J[o:o + 3, xo[i]:xo[i] + 3] = SO3.hat(Mk) @ R[i]
+                J[o:o + 3, o:o + 3] = np.eye(3)
         for key, off in zip(bkeys, bo):
             d[off:off + 6] = gtsam_local(key, ref, cur)
             J[off:off + 6, off:off + 6] = np.eye(6)
@@ -264,7 +276,9 @@ class InvariantMode(PriorMode):
 
     def inverse(self, keys, J):
         """Block by block: one (X, V) block per keyframe, the identity on the biases."""
-        dim, frames, xo, vo, _, bo = self._layout(keys)
+        dim, frames, xo, vo, _, bo, mo = self._layout(keys)
+        if (mo >= 0).any():
+            return np.linalg.inv(J)
         Ji = np.zeros_like(J)
         for size in (6, 9):
             sel = np.flatnonzero((vo >= 0) == (size == 9))

@@ -57,6 +57,8 @@ class OfflineBatch:
             raise ConfigError(f"bad offline option value ({exc})") from None
         if not own["init_method"].startswith(("smoother:", "gtsam:")):
             raise ConfigError(f"init_method must be a smoother:* or gtsam:* method, got {own['init_method']!r}")
+        if options.get("magnetometer"):
+            raise ConfigError("offline:batch does not take the magnetometer yet (smoother:* does)")
         initial = resolve_initial(dataset, config)
         start = run_method(own["init_method"], dataset, RunConfig(initial=initial, options=options))
         opts = Options.from_dict(options)

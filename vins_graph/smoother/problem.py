@@ -22,7 +22,7 @@ from gtsam.symbol_shorthand import B, V, X
 from ..errors import ConfigError, DatasetError
 from ..zupt import ZuptOptions
 
-DIMS = {"x": 6, "v": 3, "b": 6}
+DIMS = {"x": 6, "v": 3, "b": 6, "m": 3}
 
 
 @functools.lru_cache(maxsize=None)
@@ -99,6 +99,8 @@ class Options:
     zupt, zupt_*        smoother:*: zero-velocity detection (:mod:`vins_graph.zupt`); a static
                         keyframe gets a zero-motion factor to the previous one and a zero
                         body-velocity factor (:mod:`factors.zero_velocity`)
+    magnetometer        smoother:*: the world field M(k) at each keyframe with the array's field
+                        and gradient factors (:mod:`factors.magnetic`; needs mag.csv; off)
     """
     lag: int | None = None
     lag_s: float = 2.0
@@ -121,6 +123,7 @@ class Options:
     solver: str = "gn"
     max_step: float = 0.5
     lost_s: float = 3.0
+    magnetometer: bool = False
     zupt: ZuptOptions = field(default_factory=ZuptOptions)
     extra: dict = field(default_factory=dict)
 
@@ -149,6 +152,8 @@ class Options:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(opts, name)}")
             setattr(opts, name, int(getattr(opts, name)))
         opts.lag = None if opts.lag is None else int(opts.lag)
+        if not isinstance(opts.magnetometer, bool):
+            raise ConfigError(f"magnetometer is true or false, got {opts.magnetometer!r}")
         return opts
 
     def resolved(self, schedule):

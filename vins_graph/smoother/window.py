@@ -43,7 +43,7 @@ import time
 import gtsam
 import numpy as np
 import scipy.linalg
-from gtsam.symbol_shorthand import B, V, X
+from gtsam.symbol_shorthand import B, M, V, X
 
 from factors.fej import fej_jacobian
 from factors.invariant_prior import pose_tangent_to_world
@@ -69,7 +69,7 @@ def retract(values, key, d):
     kind = key_kind(key)
     if kind == "x":
         values.update(key, values.atPose3(key).retract(d))
-    elif kind == "v":
+    elif kind in ("v", "m"):
         values.update(key, values.atVector(key) + d)
     else:
         b = values.atConstantBias(key).vector() + d
@@ -84,7 +84,7 @@ def insert_state(values, k, pose, vel, bias):
 
 def copy_key(dst, src, key):
     kind = key_kind(key)
-    get = {"x": src.atPose3, "v": src.atVector, "b": src.atConstantBias}[kind]
+    get = {"x": src.atPose3, "v": src.atVector, "m": src.atVector, "b": src.atConstantBias}[kind]
     if dst.exists(key):
         dst.update(key, get(key))
     else:
@@ -151,21 +151,71 @@ class FixedLagSmoother:
         self.last_H = None
         self._graph, self._graph_ident = None, None
         self._cov_factor = None
+        self.mag_factors: dict[int, list] = {}     # k -> magnetic factors whose oldest keyframe is k
+        self.mag_fit = self._magnetometer(dataset) if self.opts.magnetometer else None
 
     # ------------------------------------------------------------ helpers
+    def _magnetometer(self, dataset):
+        from vins_graph.errors import ConfigError
+        from vins_graph.magnetic import fit_field
+        if dataset.mag is None or dataset.calibration.magnetometer is None:
+            raise ConfigError("the smoother's magnetometer option needs magnetometer data (mag.csv and the "
+                              "calibration's array); simulate with --mag-scene")
+        if self.opts.ground_truth_linearization and dataset.magfield is None:
+            raise ConfigError("ground_truth_linearization with the magnetometer needs the true field (magfield.csv)")
+        fit = fit_field(dataset.mag, dataset.calibration.magnetometer)
+        self.counters.update(mag_skipped_saturated=fit.skipped_saturated,
+                             mag_skipped_ill_conditioned=fit.skipped_ill_conditioned)
+        self.warnings = list(fit.warnings)
+        return fit
+
+    def _kf_keys(self, k):
+        """The variables of keyframe k: X, V, B, and M with the magnetometer."""
+        return keyframe_keys(k) + ([M(k)] if self.mag_fit is not None else [])
+
+    def _fit_at(self, t):
+        """The array fit's (B^I, G^I, covariance) at keyframe time t (interpolated between samples)."""
+        f = self.mag_fit
+        j = int(np.clip(np.searchsorted(f.t, t), 1, len(f.t) - 1))
+        a = float(np.clip((t - f.t[j - 1]) / (f.t[j] - f.t[j - 1]), 0.0, 1.0))
+        return tuple((1 - a) * x[j - 1] + a * x[j] for x in (f.B_I, f.G_I, f.cov))
+
+    def _add_magnetic(self, k, kp):
+        """M(k) from the fitted field at the predicted pose, its field factor and the gradient factor from kp."""
+        from factors.magnetic import gradient_factor_covariance, mag_field_factor, mag_gradient_factor
+        z, G, C = self._fit_at(self.times[k])
+        T = self.values.atPose3(X(k))
+        R = T.rotation().matrix()
+        self.values.insert(M(k), R @ z)
+        added = [(k, mag_field_factor(X(k), M(k), z, C[:3, :3]))]
+        if kp is not None:
+            zp, Gp, Cp = self._fit_at(self.times[kp])
+            Tp = self.values.atPose3(X(kp))
+            cov = gradient_factor_covariance(Tp.rotation().matrix(), R, T.translation() - Tp.translation(),
+                                             Cp[3:, 3:], C[3:, 3:])
+            added.append((kp, mag_gradient_factor(X(kp), M(kp), X(k), M(k), Gp, G, cov)))
+        for oldest, f in added:
+            self.mag_factors.setdefault(oldest, []).append(f)
+            if self.history is not None:
+                self.history.append(("factor", f))
+
     def _truth_values(self):
         vals = gtsam.Values()
+        field = self.ds.magfield if self.opts.magnetometer else None
         for k, (t, _, _) in enumerate(self.schedule):
             R, p, v, bg, ba = self.ds.groundtruth.state(t)
             insert_state(vals, k, gtsam.Pose3(gtsam.Rot3(R), p), v, gtsam.imuBias.ConstantBias(ba, bg))
+            if field is not None:
+                vals.insert(M(k), np.array([np.interp(t, field.t, field.B_G[:, i]) for i in range(3)]))
         return vals
 
     def window_keys(self):
-        return [key for k in self.window for key in keyframe_keys(k)]
+        return [key for k in self.window for key in self._kf_keys(k)]
 
     def window_factors(self):
         return ([self.imu_factors[k] for k in self.window if k in self.imu_factors]
-                + [f for k in self.window for f in self.motion_factors.get(k, ())] + self.tracks.factors())
+                + [f for k in self.window for f in self.motion_factors.get(k, ())]
+                + [f for k in self.window for f in self.mag_factors.get(k, ())] + self.tracks.factors())
 
     def _points(self):
         """(current, linearization) Values: the truth in the ground-truth mode, x_lin for frozen keys."""
@@ -378,7 +428,7 @@ class FixedLagSmoother:
         """The factors that leave with keyframe k (its IMU and zero-motion factors, the smart factors
         that see it), not yet removed."""
         out = [self.imu_factors[k]] if k in self.imu_factors else []
-        return out + self.motion_factors.get(k, []) + self.tracks.absorbing(k)
+        return out + self.motion_factors.get(k, []) + self.mag_factors.get(k, []) + self.tracks.absorbing(k)
 
     def _linearize_window(self, keys):
         """The window's (H, g); when a keyframe will leave after this step, its marginalization system too.
@@ -405,7 +455,7 @@ class FixedLagSmoother:
         return H, g
 
     def _marginal_order(self, k, absorbed):
-        keys = set(keyframe_keys(k))
+        keys = set(self._kf_keys(k))
         for f in absorbed:
             keys.update(f.keys())
         if self.prior is not None:
@@ -434,7 +484,7 @@ class FixedLagSmoother:
     # ------------------------------------------------------------ marginalization
     def marginalize_oldest(self):
         k = self.window[0]
-        mkeys = keyframe_keys(k)
+        mkeys = self._kf_keys(k)
         pending = getattr(self, "_pending", None)
         if pending is not None and pending[0] == k:
             _, order, H, g, at = pending          # the last step's own linearization (before the step)
@@ -446,6 +496,7 @@ class FixedLagSmoother:
         self._pending = None
         absorbed = [self.imu_factors.pop(k)] if k in self.imu_factors else []
         absorbed += self.motion_factors.pop(k, [])
+        absorbed += self.mag_factors.pop(k, [])
         absorbed += self.tracks.absorb(k)
         lay = Layout(order)
         rest = [key for key in order if key not in mkeys]
@@ -566,6 +617,7 @@ class FixedLagSmoother:
             if self.mode.freeze_linearization:
                 for key in keyframe_keys(k):
                     copy_key(self.lin, self.values, key)
+            kp = None
         else:
             kp = self.window[-1]
             T, v, b = self.state(kp) if self.truth is not None else (
@@ -581,6 +633,8 @@ class FixedLagSmoother:
                 self._add_zero_motion(kp, k, t - self.times[kp])
         self.window.append(k)
         self.times[k] = t
+        if self.mag_fit is not None:
+            self._add_magnetic(k, kp)
         if len(feature_ids) == 0:
             self.counters["keyframes_without_features"] += 1
         changed = self.tracks.add_frame(k, feature_ids, uv)

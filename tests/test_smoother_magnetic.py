@@ -1,0 +1,109 @@
+"""The smoother with the magnetometer (``--set magnetometer=true``): M(k) per keyframe, magnetic factors."""
+import gtsam
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from vins_graph.cli import main
+from vins_graph.estimators import RunConfig, resolve_initial, run_method
+from vins_graph.eval.evaluate import evaluate
+from vins_graph.sim import SimConfig, simulate
+from vins_graph.smoother.window import FixedLagSmoother, Layout
+
+MAG = {"magnetometer": True}
+
+
+@pytest.fixture(scope="module")
+def short():
+    return simulate(SimConfig(duration=1.5, seed=1, mag_scene="dipoles"))
+
+
+@pytest.fixture(scope="module")
+def medium():
+    return simulate(SimConfig(duration=2.5, seed=1, mag_scene="dipoles"))
+
+
+def _initial(ds, yaw=1.0):
+    return resolve_initial(ds, RunConfig(init="draw", init_yaw_sigma_deg=yaw))
+
+
+@pytest.mark.parametrize("mode", ["std", "invariant"])
+def test_marginalization_stays_exact(short, mode):
+    """At ground-truth linearization the window's solution and covariance equal a batch solve over every
+    factor ever added (the magnetic ones included) with the initial prior."""
+    sm = FixedLagSmoother(short, _initial(short), mode,
+                          {**MAG, "ground_truth_linearization": True, "lag": 3, "keep_factors": True}).run()
+    assert sum(1 for e in sm.history if e[0] == "marginalize") >= 10
+    keys = [k for i in range(len(sm.schedule)) for k in sm._kf_keys(i)]
+    lay = Layout(keys)
+    wk = sm.window_keys()
+    iw = lay.idx(wk)
+    dw = np.concatenate([sm.delta[k] for k in wk])
+    Sw = np.linalg.inv(sm.last_H)
+    smart = list(sm.tracks.factors())
+    for ev in sm.history:
+        if ev[0] == "marginalize":
+            smart += [f for f in ev[2] if isinstance(f, gtsam.SmartProjectionPoseFactorCal3_S2)]
+    factors = [e[1] for e in sm.history if e[0] == "factor"] + smart
+    magnetic = [f for f in factors if isinstance(f, gtsam.CustomFactor)]
+    assert len(magnetic) >= 2 * len(sm.schedule) - 1
+    graph = gtsam.NonlinearFactorGraph()
+    for f in factors:
+        graph.add(f)
+    order = gtsam.Ordering()
+    for k in keys:
+        order.push_back(k)
+    H, eta = graph.linearize(sm.truth).hessian(order)
+    g = -eta.ravel()
+    p0 = sm.prior0
+    d, J = sm.mode.local(p0.keys, p0.ref, sm.truth)
+    i = lay.idx(p0.keys)
+    H[np.ix_(i, i)] += J.T @ p0.H @ J
+    g[i] += J.T @ (p0.g + p0.H @ d)
+    dx, Sigma = -np.linalg.solve(H, g), np.linalg.inv(H)
+    assert np.linalg.norm(dw - dx[iw]) / np.linalg.norm(dx[iw]) < 1e-6
+    Sw = Sw[np.ix_(Layout(sm.last_keys).idx(wk), Layout(sm.last_keys).idx(wk))]
+    assert np.linalg.norm(Sw - Sigma[np.ix_(iw, iw)]) / np.linalg.norm(Sigma[np.ix_(iw, iw)]) < 1e-6
+
+
+@pytest.mark.parametrize("mode", ["fej", "invariant", "oc"])
+def test_nullspace_energy_with_magnetic_factors(medium, mode):
+    sm = FixedLagSmoother(medium, _initial(medium), mode, {**MAG, "nullspace_free_prior": True}).run()
+    assert any(k for k in sm.window_keys() if gtsam.Symbol(k).chr() == ord("m"))
+    e = sm.nullspace_energy()
+    assert np.all(np.abs(e) <= 1e-12), e
+    std = FixedLagSmoother(medium, _initial(medium), "std", {**MAG, "nullspace_free_prior": True}).run()
+    assert abs(std.nullspace_energy()[3]) >= 100 * np.abs(e).max()
+
+
+def test_heading_invariance_and_world_transform(medium):
+    a0, b0 = _initial(medium, 0.1), _initial(medium, 30.0)
+    a = run_method("smoother:invariant", medium, RunConfig(initial=a0, options=MAG)).estimate
+    b = run_method("smoother:invariant", medium, RunConfig(initial=b0, options=MAG)).estimate
+    assert np.linalg.norm(a.p_GI - b.p_GI, axis=1).max() < 1e-3
+    R_w, t_w = Rotation.from_rotvec([0, 0, 0.8]).as_matrix(), np.array([2.0, -4.0, 1.0])
+    c = run_method("smoother:invariant", medium.transformed_world(R_w, t_w),
+                   RunConfig(initial=a0.transformed(R_w, t_w), options=MAG)).estimate
+    assert np.abs(c.p_GI - (a.p_GI @ R_w.T + t_w)).max() < 1e-9
+
+
+def test_the_magnetometer_makes_the_smoother_more_accurate():
+    ds = simulate(SimConfig(duration=20.0, seed=8, mag_scene="dipoles"))
+    plain = evaluate(run_method("smoother:invariant", ds, RunConfig()).estimate, ds.groundtruth)
+    mag = evaluate(run_method("smoother:invariant", ds, RunConfig(options=MAG)).estimate, ds.groundtruth)
+    assert mag.ate_m < 0.5 * plain.ate_m, (mag.ate_m, plain.ate_m)
+    assert 0.2 < mag.nees_ori < 8 and 0.2 < mag.nees_pos < 8
+
+
+def test_bad_input(tmp_path, capsys):
+    from vins_graph.io import write_dataset
+    write_dataset(simulate(SimConfig(duration=1.0, seed=1)), tmp_path / "ds")
+    for method, message in (("smoother:invariant", "needs magnetometer data"),
+                            ("gtsam:batch", "does not take the magnetometer"),
+                            ("offline:batch", "does not take the magnetometer")):
+        out = tmp_path / "out"
+        assert main(["run", "--data", str(tmp_path / "ds"), "--method", method, "--set", "magnetometer=true",
+                     "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err and "Traceback" not in err, err
+        assert not (out / "run.json").exists()
