@@ -67,10 +67,10 @@ def main(argv=None):
 
 def _run(args):
     import numpy as np
-    from vins_graph.estimators import split_registered
+    from vins_graph.estimators import split_method_list, split_registered
     from vins_graph.io import write_json
     from vins_graph.study.plots import pyplot, save_figure
-    methods, missing = split_registered([m for m in args.methods.split(",") if m])
+    methods, missing = split_registered(split_method_list(args.methods))
     jobs = [(m, s, args.trajectory, args.duration, args.seed, args.vision_after) for m in methods for s in SIGMAS]
     if args.jobs > 1:
         with ProcessPoolExecutor(args.jobs) as pool:

@@ -12,7 +12,10 @@ Checked (the issue's must-shows):
 
 * for ``mvins:ri`` (and ``mvins:oc`` once registered) the LCOV rows equal the
   normal rows to 1e-6;
-* for ``mvins:std`` the LCOV angular drift is larger on most trajectories.
+* for ``mvins:std`` the LCOV angular drift is larger on most trajectories;
+* ``smoother:invariant`` with the magnetometer has an ATE no larger than
+  ``mvins:ri``'s on every trajectory (at the small sigma), and its LCOV run
+  ends within 1 mm of the normal one.
 
 The paper's numbers (data/caruso_mimsckf_table1.csv) are printed beside
 ours; they come from other trajectories and sensors, so only their pattern
@@ -39,7 +42,8 @@ sys.path.insert(0, str(REPO))
 import vins_graph._threads  # noqa: E402,F401  (one BLAS thread per process)
 
 TRAJECTORIES = ("circle", "figure8", "sine3d", "udel_gore", "euroc_V1_01_easy")
-METHODS = ("mvins:std", "mvins:ri", "mvins:oc")
+METHODS = ("mvins:std", "mvins:ri", "mvins:oc", "smoother:invariant[magnetometer=true]")
+SMOOTHER = "smoother:invariant[magnetometer=true]"
 PAPER_FILTERS = {"mvins:std": "mi-msckf", "mvins:ri": "ri-mi-msckf", "mvins:oc": "oc-mi-msckf"}
 SIGMAS = (0.1, 30.0)
 PUBLISHED = REPO / "data" / "caruso_mimsckf_table1.csv"
@@ -55,12 +59,15 @@ def one_run(label, spec, duration, seed, method, sigma):
     est = run_method(method, ds, RunConfig(init="truth", init_yaw_sigma_deg=sigma)).estimate
     gt = ds.groundtruth.at(est.t)
     from scipy.spatial.transform import Rotation
+    from vins_graph.eval.evaluate import evaluate
+    ev = evaluate(est, ds.groundtruth)
     R_err = Rotation.from_quat(gt.q_GI[-1]) * Rotation.from_quat(est.q_GI[-1]).inv()
     length = float(path_length(gt.p_GI)[-1])
     return {"trajectory": label, "method": method, "sigma_deg": sigma, "path_m": length,
             "duration_s": float(est.t[-1] - est.t[0]),
             "drift_pct": float(100 * np.linalg.norm(est.p_GI[-1] - gt.p_GI[-1]) / length),
-            "drift_deg": float(np.degrees(R_err.magnitude())), "p_end": est.p_GI[-1].tolist()}
+            "drift_deg": float(np.degrees(R_err.magnitude())), "p_end": est.p_GI[-1].tolist(),
+            "ate_m": ev.ate_m, "ate_deg": ev.ate_deg}
 
 
 def fig4_run(spec, duration, seed, method, sigma):
@@ -83,6 +90,7 @@ def fig4_run(spec, duration, seed, method, sigma):
 def fig4(label, spec, duration, seed, methods, runs, jobs):
     """Caruso Fig. 4: ``runs`` runs of Traj1 at the small sigma; final NEES and the final positions' spread."""
     import numpy as np
+    methods = [m for m in methods if m != SMOOTHER]
     tasks = [(spec, duration, seed + i, m, SIGMAS[0]) for m in methods for i in range(runs)]
     if jobs > 1:
         with ProcessPoolExecutor(jobs) as pool:
@@ -138,11 +146,11 @@ def main(argv=None):
 
 def _run(args):
     import numpy as np
-    from vins_graph.estimators import split_registered
+    from vins_graph.estimators import split_method_list, split_registered
     from vins_graph.io import write_json
     from vins_graph.study.reproduce import BUILTIN_TRAJECTORIES, resolve_trajectories
     trajectories = resolve_trajectories(args.trajectories, args.trajectory_dir)
-    methods, missing = split_registered([m for m in args.methods.split(",") if m])
+    methods, missing = split_registered(split_method_list(args.methods))
     jobs = [(label, spec, args.duration if label in BUILTIN_TRAJECTORIES else None, args.seed, m, s)
             for label, spec in trajectories for m in methods for s in SIGMAS]
     if args.jobs > 1:
@@ -160,7 +168,7 @@ def _run(args):
              "|---|" + "---|" * len(labels)]
     for m in methods:
         for s in SIGMAS:
-            name = f"`{m}`" + (" LCOV" if s > 1 else "")
+            name = f"`{m}`".replace("[magnetometer=true]", " + magnetometer") + (" LCOV" if s > 1 else "")
             cells = [f"{res[(lab, m, s)]['drift_pct']:.3f} / {res[(lab, m, s)]['drift_deg']:.3f}" for lab in labels]
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
             paper = published.get((PAPER_FILTERS.get(m), s > 1))
@@ -168,8 +176,20 @@ def _run(args):
                 lines.append(f"| paper {PAPER_FILTERS[m]}" + (" LCOV" if s > 1 else "") + " | "
                              + " | ".join(f"{a:.2f} / {b:.2f}" for a, b in paper[:len(labels)]) + " |")
     checks = []
+    if SMOOTHER in methods and "mvins:ri" in methods:
+        wins = [lab for lab in labels
+                if res[(lab, SMOOTHER, SIGMAS[0])]["ate_m"] <= res[(lab, "mvins:ri", SIGMAS[0])]["ate_m"]]
+        lines += ["", "ATE (m, posyaw-aligned) at the small sigma: " + ", ".join(
+            f"{lab} smoother {res[(lab, SMOOTHER, SIGMAS[0])]['ate_m']:.3f} / mvins:ri "
+            f"{res[(lab, 'mvins:ri', SIGMAS[0])]['ate_m']:.3f}" for lab in labels)]
+        checks.append((SMOOTHER, f"ATE <= mvins:ri's on {len(wins)} of {len(labels)} trajectories",
+                       len(wins) == len(labels)))
     for m in methods:
-        if m.endswith(":std"):
+        if m == SMOOTHER:
+            diff = max(float(np.abs(np.subtract(res[(lab, m, SIGMAS[1])]["p_end"], res[(lab, m, SIGMAS[0])]["p_end"]))
+                             .max()) for lab in labels)
+            checks.append((m, f"LCOV final position within 1 mm of the normal one ({diff:.2g} m)", diff < 1e-3))
+        elif m.endswith(":std"):
             larger = sum(res[(lab, m, SIGMAS[1])]["drift_deg"] > res[(lab, m, SIGMAS[0])]["drift_deg"]
                          for lab in labels)
             checks.append((m, f"LCOV angular drift larger on most trajectories ({larger} of {len(labels)})",

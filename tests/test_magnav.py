@@ -268,3 +268,18 @@ def test_mvins_bad_input(tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and message in err and "Traceback" not in err, err
         assert not (out / "run.json").exists()
+
+
+def test_saturated_samples_are_skipped_counted_and_warned(short):
+    """A sensor range below the field: the clipped samples are left out of the fit, counted in run.json and
+    warned about; the filter runs on the remaining sensors."""
+    import dataclasses
+    limit = float(np.percentile(np.abs(short.mag.B).max(axis=1), 90))     # a tenth of the samples clip
+    arr = dataclasses.replace(short.calibration.magnetometer, saturation_uT=limit)
+    ds = short.replace(calibration=dataclasses.replace(short.calibration, magnetometer=arr))
+    sat = int(np.any(np.abs(short.mag.B) >= limit, axis=1).sum())
+    assert sat > 0
+    for method in ("mi:ri", "mvins:ri"):
+        res = run_method(method, ds, RunConfig())
+        assert res.info["counters"]["mag_skipped_saturated"] == sat
+        assert any("saturation" in w for w in res.info["warnings"])

@@ -16,7 +16,12 @@ Its Jacobian, in world-frame error (``R = Exp(theta) R_est``, additive B):
 ``dW = A_th theta + A_v dv`` with ``A_th = Gw [v]x - [Gw v]x`` and ``A_v = Gw``
 (``Gw = R G R^T``), so the B row of one step's Phi is
 ``dt/2 (A_th,j S_th + A_v,j S_v + (A_th,j+1 Phi_th + A_v,j+1 Phi_v))``, the
-last two through that step's IMU Phi.  The paper's footnote 3 holds here too:
+last two through that step's IMU Phi.  So the field's increments on the
+velocity, the gyro bias and the accelerometer bias (the paper's ``Delta B_v``,
+``Delta B_g``, ``Delta B_a``) are integrated with the same trapezoid: each
+step adds ``dt/2`` times ``A_v`` (and ``A_th``) applied to the velocity (and
+rotation) Jacobians of its two ends, and the bias columns of those come from
+the IMU's own discrete model.  The paper's footnote 3 holds here too:
 the model is not log-linear, so tests/test_magnav.py checks every Phi
 against finite differences of this discrete model.
 
