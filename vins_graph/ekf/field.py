@@ -24,9 +24,12 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..lie import SO3
-from ..magnav.filter import FB, N_STATE, interval
 from ..magnetic import fit_field
 from .imu import TH
+
+# the magneto-inertial block of vins_graph.magnav.filter, whose propagation is imported where it runs
+# (that module builds on this package's IMU model)
+N_STATE, FB = 18, slice(15, 18)
 
 SUPPORTED = ("std", "ri", "oc")
 UP = np.array([0.0, 0.0, 1.0])
@@ -94,6 +97,7 @@ class FieldState:
         f, filt = self.fit, self.f
         G_a, G_b = self._interp(ts[0], f.G_I), self._interp(ts[-1], f.G_I)
         C_g = self._interp(0.5 * (ts[0] + ts[-1]), f.cov[:, 3:, 3:])
+        from ..magnav.filter import interval
         M0 = self.state_map(filt.p, filt.v, self.B)
         R, p, v, B, Phi_w, Q_w = interval((filt.R, filt.p, filt.v, filt.bg, filt.ba, self.B), ts, gyro, accel,
                                           G_a, G_b, C_g, filt.gravity, filt.noise)
