@@ -283,3 +283,11 @@ def test_saturated_samples_are_skipped_counted_and_warned(short):
         res = run_method(method, ds, RunConfig())
         assert res.info["counters"]["mag_skipped_saturated"] == sat
         assert any("saturation" in w for w in res.info["warnings"])
+
+
+def test_each_family_imports_first_in_a_fresh_interpreter():
+    import subprocess
+    import sys
+    for module in ("vins_graph.magnav", "vins_graph.ekf.field", "factors.magnetic"):
+        proc = subprocess.run([sys.executable, "-c", f"import {module}"], capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stderr
