@@ -25,7 +25,8 @@ any linearization point.  With ``a = R_k^T dM``, ``b = R_k^T dp``,
     dr/dM_k = -R_k^T,   dr/dM_k+1 = R_k^T
 
 :func:`gradient_factor_covariance` gives its noise from the fits' gradient
-covariances along the keyframes' displacement.
+covariances along the keyframes' displacement, each fit counted once per
+factor as if held over the interval.
 """
 import gtsam
 import numpy as np
@@ -91,9 +92,12 @@ def gradient_factor_covariance(R0, R1, dp_G, C_g0, C_g1, floor_uT=1e-4):
     """Covariance of the gradient factor's residual from the two fits' gradient noise (5x5 each).
 
     ``r`` holds ``-1/2 (D(b) g0 + S D(c) g1)`` with ``b = R0^T dp``, ``c = R1^T dp`` and ``D`` the
-    array model's design block; a small floor keeps it positive definite at rest."""
+    array model's design block.  Each keyframe's fit enters the factors on both its sides, so the
+    factors are not independent; counting one gradient noise per factor, as if held over the
+    interval (``g0 = g1``, covariance the mean of the two), gives the summed field change its
+    right long-run variance, as the filter does (:mod:`vins_graph.magnav.filter`).  A small floor
+    keeps it positive definite at rest."""
     b, c = R0.T @ dp_G, R1.T @ dp_G
-    D0, D1 = gradient_design(b)[:, 3:], gradient_design(c)[:, 3:]
     S = R0.T @ R1
-    cov = 0.25 * (D0 @ C_g0 @ D0.T + S @ D1 @ C_g1 @ D1.T @ S.T)
-    return cov + floor_uT ** 2 * np.eye(3)
+    D = 0.5 * (gradient_design(b)[:, 3:] + S @ gradient_design(c)[:, 3:])
+    return D @ (0.5 * (C_g0 + C_g1)) @ D.T + floor_uT ** 2 * np.eye(3)

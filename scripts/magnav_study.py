@@ -56,7 +56,7 @@ def uniform_check(trajectory, duration, seed):
         ds = simulate(SimConfig(trajectory=trajectory, duration=duration, seed=seed, mag_scene=scene))
         filt = MagInertialFilter(ds, RunConfig(), "ri")
         res = filt.run()
-        out[scene] = {"velocity_sigma_end_mps": float(np.sqrt(np.trace(filt.P[6:9, 6:9]))),
+        out[scene] = {"velocity_sigma_end_mps": float(np.sqrt(np.trace(filt.world_covariance()[6:9, 6:9]))),
                       "position_sigma_end_m": float(np.sqrt(np.trace(res.estimate.cov[-1, 3:6, 3:6]))),
                       "warnings": res.info["warnings"]}
     return out

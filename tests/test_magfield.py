@@ -37,7 +37,7 @@ def test_analytic_gradient_matches_finite_differences():
     p = query_points(scene, 4, 50)
     _, G = scene.field_and_gradient(p)
     h = 1e-5
-    num = np.stack([(scene.field(p + h * e) - scene.field(p - h * e)) / (2 * h) for e in np.eye(3)], axis=2)
+    num = np.stack([(scene.field_at(p + h * e) - scene.field_at(p - h * e)) / (2 * h) for e in np.eye(3)], axis=2)
     assert np.abs(num - G).max() < 1e-6 * max(1.0, np.abs(G).max())
 
 
@@ -51,7 +51,7 @@ def test_field_is_minus_the_gradient_of_the_dipole_potential():
         return MU0_4PI_UT * (np.einsum("nki,ki->nk", r, scene.dipole_m) / np.linalg.norm(r, axis=2) ** 3).sum(1)
     h = 1e-6
     grad = np.stack([(potential(p + h * e) - potential(p - h * e)) / (2 * h) for e in np.eye(3)], axis=1)
-    assert np.allclose(scene.field(p), earth_field() - grad, atol=1e-6, rtol=1e-6)
+    assert np.allclose(scene.field_at(p), earth_field() - grad, atol=1e-6, rtol=1e-6)
 
 
 def test_earth_scene_is_uniform():
@@ -87,7 +87,7 @@ def test_simulated_array_reads_the_body_field_at_each_sensor(mag_ds):
     t = ds.mag.t[rows][0]
     gt = ds.groundtruth.at([t])
     R = Rotation.from_quat(gt.q_GI[0]).as_matrix()
-    expect = ds.magscene.field(gt.p_GI[0] + arr.offsets_m @ R.T) @ R
+    expect = ds.magscene.field_at(gt.p_GI[0] + arr.offsets_m @ R.T) @ R
     resid = (ds.mag.B[rows] - expect) / arr.noise_uT
     assert np.abs(resid).max() < 5.0 and np.abs(resid).max() > 0.05   # noise of the stated sigma is there
     B, G = ds.magscene.field_and_gradient(gt.p_GI)
@@ -177,11 +177,14 @@ def test_simulation_is_deterministic_and_without_the_magnetometer_unchanged(tmp_
         write_dataset(simulate(SimConfig(duration=1.0, seed=4, mag_scene="dipoles")), tmp_path / name)
     for f in ("mag.csv", "magfield.csv", "magscene.yaml", "calibration.yaml", "imu.csv"):
         assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
+    # the magnetometer's streams are appended: everything else is bit-identical with or without it
     plain = simulate(SimConfig(duration=1.0, seed=4))
-    with_mag = read_dataset(tmp_path / "a")
+    with_mag = simulate(SimConfig(duration=1.0, seed=4, mag_scene="dipoles"))
     assert plain.mag is None and plain.calibration.magnetometer is None
-    assert np.allclose(plain.imu.gyro, with_mag.imu.gyro, atol=1e-9)
-    assert np.allclose(plain.features.uv, with_mag.features.uv, atol=1e-6)
+    for a, b in ((plain.imu.gyro, with_mag.imu.gyro), (plain.imu.accel, with_mag.imu.accel),
+                 (plain.features.uv, with_mag.features.uv), (plain.groundtruth.p_GI, with_mag.groundtruth.p_GI),
+                 (plain.groundtruth.bg, with_mag.groundtruth.bg)):
+        assert np.array_equal(a, b)
 
 
 def test_round_trip_and_a_moved_world(tmp_path, mag_ds):

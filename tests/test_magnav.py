@@ -162,7 +162,8 @@ def test_ri_is_accurate_and_consistent_on_the_dipole_scene(long):
 def _velocity_sigma(ds):
     filt = MagInertialFilter(ds, RunConfig(), "ri")
     res = filt.run()
-    return res, np.sqrt(np.trace(filt.P[6:9, 6:9])), np.sqrt(np.trace(res.estimate.cov[-1, 3:6, 3:6]))
+    P = filt.world_covariance()           # ri's own coordinates mix velocity with rotation
+    return res, np.sqrt(np.trace(P[6:9, 6:9])), np.sqrt(np.trace(res.estimate.cov[-1, 3:6, 3:6]))
 
 
 def test_uniform_field_leaves_velocity_unobservable_and_says_so(short):
@@ -201,7 +202,8 @@ def test_run_cli_on_a_simulated_array(tmp_path, capsys):
     assert main(["run", "--data", str(ds), "--method", "mi:ri", "--out", str(out)]) == 0
     import json
     run = json.loads((out / "run.json").read_text())
-    assert run["counters"]["mag_updates"] == 499 and run["warnings"] == []
+    # every array sample after the initial one (5 s at 100 Hz)
+    assert run["counters"]["mag_updates"] == 5 * 100 - 1 and run["warnings"] == []
 
 
 # ------------------------------------------------------------ the MSCKF with the array (mvins)
@@ -216,10 +218,10 @@ def _mvins_observability(ds, variant_name):
     rec = ObservabilityRecorder()
     variant = make_variant(variant_name)
     f = MsckfFilter(ds, RunConfig(init="draw", options={"magnetometer": True}), variant, recorder=rec)
-    N0 = np.vstack([variant.start_basis((f.R, f.p, f.v), f.truth), f.field.basis_block(f.p, f.v)])
-    f.run()
+    N0 = np.vstack([variant.start_basis((f.R, f.p, f.v), f.truth), f.field.basis_block(f.field.B)])
+    res = f.run()
     O = rec.matrix
-    assert O.shape[1] == 18 and f.field.counts["mag_updates"] > 90
+    assert O.shape[1] == 18 and res.info["counters"]["mag_updates"] > 90
     return np.linalg.norm(O @ N0, axis=0) / (np.linalg.norm(O) * np.linalg.norm(N0, axis=0))
 
 

@@ -52,13 +52,20 @@ class FieldFit:
     warnings: list = field(default_factory=list)
     variance_factor: np.ndarray | None = None   # (N,) >= 1: how far the residuals exceed the sensor noise
 
-    def B_cov(self, k):
-        return self.cov[k, :3, :3]
+    def at(self, t):
+        """``(B_I, G_I, cov)`` at time t, linear between the two samples around it (clamped at the ends)."""
+        j = int(np.clip(np.searchsorted(self.t, t), 1, len(self.t) - 1))
+        a = float(np.clip((t - self.t[j - 1]) / (self.t[j] - self.t[j - 1]), 0.0, 1.0))
+        return tuple((1 - a) * x[j - 1] + a * x[j] for x in (self.B_I, self.G_I, self.cov))
 
-    def G_cov(self, k):
-        """(9, 9) covariance of vec(G) (row-major), from the 5 free entries."""
-        L = vec_of_free()
-        return L @ self.cov[k, 3:, 3:] @ L.T
+    def require(self, what):
+        """Stop with one clear line when fewer than two samples survived the fit."""
+        from .errors import DatasetError
+        if len(self.t) < 2:
+            raise DatasetError("mag.csv", f"fewer than two usable magnetometer samples for {what} "
+                                          f"({self.skipped_saturated} saturated, {self.skipped_ill_conditioned} "
+                                          "times ill-conditioned)")
+        return self
 
 
 def vec_of_free():

@@ -22,17 +22,17 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..conventions import UP_G as UP
 from ..errors import ConfigError
 from ..lie import SO3
 from ..magnetic import fit_field
 from .imu import TH
 
-# the magneto-inertial block of vins_graph.magnav.filter, whose propagation is imported where it runs
-# (that module builds on this package's IMU model)
+# the magneto-inertial block of vins_graph.magnav.filter, imported where it runs (that module builds on
+# this package's IMU model)
 N_STATE, FB = 18, slice(15, 18)
 
 SUPPORTED = ("std", "ri", "oc")
-UP = np.array([0.0, 0.0, 1.0])
 
 
 class FieldState:
@@ -40,29 +40,26 @@ class FieldState:
 
     def __init__(self, filt, dataset):
         if dataset.mag is None or dataset.calibration.magnetometer is None:
-            raise ConfigError(f"the magnetometer option (mvins:{filt.variant.name}) needs magnetometer data "
-                              "(mag.csv and the calibration's array); simulate with --mag-scene")
+            raise ConfigError(f"the magnetometer option (mvins:{filt.variant.name}, or magnetometer=true) needs "
+                              "magnetometer data (mag.csv and the calibration's array); simulate with --mag-scene")
         if filt.variant.name not in SUPPORTED:
             raise ConfigError(f"the magnetometer is supported with the variants {', '.join(SUPPORTED)}, "
                               f"not {filt.variant.name!r}")
         self.f = filt
-        self.fit = fit_field(dataset.mag, dataset.calibration.magnetometer)
+        self.fit = fit_field(dataset.mag, dataset.calibration.magnetometer).require(f"mvins:{filt.variant.name}")
         self.invariant = filt.coords.name == "right-invariant"
         self.oc = filt.variant.name == "oc"
         self.B = self.B_first = None          # B_first: the last propagated B (OC's basis)
-        self.counts = {"mag_updates": 0, "mag_skipped_saturated": self.fit.skipped_saturated,
+        self.counts = {"mag_skipped_saturated": self.fit.skipped_saturated,
                        "mag_skipped_ill_conditioned": self.fit.skipped_ill_conditioned}
         self.warnings = list(self.fit.warnings)
 
     # ------------------------------------------------------------ coordinates
 
     def state_map(self, p, v, B):
-        """d(own)/d(world) of the 18-state IMU block."""
-        M = np.eye(N_STATE)
-        M[:15, :15] = self.f.coords.imu_map(p, v)
-        if self.invariant:
-            M[FB, TH] = SO3.hat(B)
-        return M
+        """d(own)/d(world) of the 18-state IMU block (the magneto-inertial filter's maps)."""
+        from ..magnav.filter import RightInvariantError, WorldError
+        return (RightInvariantError if self.invariant else WorldError).state_map(p, v, B)
 
     def inject(self, dx):
         th, dB = dx[TH], dx[FB]
@@ -73,20 +70,13 @@ class FieldState:
 
     # ------------------------------------------------------------ start
 
-    def _interp(self, t, values):
-        f = self.fit
-        k = int(np.clip(np.searchsorted(f.t, t), 1, len(f.t) - 1))
-        a = float(np.clip((t - f.t[k - 1]) / (f.t[k] - f.t[k - 1]), 0.0, 1.0))
-        return (1 - a) * values[k - 1] + a * values[k]
-
     def initial_covariance(self, init):
         """B from the fit at the start, ``B = R B^I``; its errors from the rotation's and the fit's."""
-        self.B = self.B_first = init.R_GI @ self._interp(init.t, self.fit.B_I)
+        from ..magnav.filter import initial_covariance_world
+        B_I, _, C = self.fit.at(init.t)
+        self.B, Pw = initial_covariance_world(init.P0, init.R_GI, B_I, C[:3, :3])
+        self.B_first = self.B
         self.next_k = int(np.searchsorted(self.fit.t, init.t + 1e-9))    # the next sample to update with
-        J = np.eye(N_STATE)[:, :15].copy()
-        J[FB, TH] = -SO3.hat(self.B)             # dB = -[B]x theta + R n_B
-        Pw = J @ init.P0 @ J.T
-        Pw[FB, FB] += init.R_GI @ self._interp(init.t, self.fit.cov[:, :3, :3]) @ init.R_GI.T
         M = self.state_map(init.p_GI, init.v_GI, self.B)
         return M @ Pw @ M.T
 
@@ -94,9 +84,9 @@ class FieldState:
 
     def interval(self, ts, gyro, accel):
         """Propagate (R, p, v, B) over ``ts``: the end state and Phi, Q in the filter's coordinates."""
-        f, filt = self.fit, self.f
-        G_a, G_b = self._interp(ts[0], f.G_I), self._interp(ts[-1], f.G_I)
-        C_g = self._interp(0.5 * (ts[0] + ts[-1]), f.cov[:, 3:, 3:])
+        filt = self.f
+        (_, G_a, C_a), (_, G_b, C_b) = self.fit.at(ts[0]), self.fit.at(ts[-1])
+        C_g = 0.5 * (C_a[3:, 3:] + C_b[3:, 3:])
         from ..magnav.filter import interval
         M0 = self.state_map(filt.p, filt.v, self.B)
         R, p, v, B, Phi_w, Q_w = interval((filt.R, filt.p, filt.v, filt.bg, filt.ba, self.B), ts, gyro, accel,
@@ -109,12 +99,11 @@ class FieldState:
 
     def update_rows(self, k):
         """Whitened (H, r) of array sample k over the full state."""
+        from ..magnav.filter import field_jacobian_world
         filt = self.f
         C = self.fit.cov[k, :3, :3]
         L = np.linalg.cholesky(C)
-        H_w = np.zeros((3, N_STATE))
-        H_w[:, TH] = filt.R.T @ SO3.hat(self.B)
-        H_w[:, FB] = filt.R.T
+        H_w = field_jacobian_world(filt.R, self.B)
         if self.oc:
             # H N = 0 with N at the propagated estimate: H_th g = -H_B (g x B_first), minimally
             w = -H_w[:, FB] @ np.cross(UP, self.B_first)
@@ -122,22 +111,21 @@ class FieldState:
         H = np.zeros((3, len(filt.P)))
         H[:, :N_STATE] = H_w @ np.linalg.inv(self.state_map(filt.p, filt.v, self.B))
         r = self.fit.B_I[k] - filt.R.T @ self.B
-        self.counts["mag_updates"] += 1
         return np.linalg.solve(L, H), np.linalg.solve(L, r)
 
-    def basis_block(self, p, v):
-        """The B rows (3x4) of the unobservable directions (yaw, x, y, z) in the filter's coordinates."""
+    def basis_block(self, B):
+        """The B rows (3x4) of the unobservable directions (yaw, x, y, z) at the field B, in the filter's
+        coordinates."""
         N = np.zeros((3, 4))
         if not self.invariant:
-            N[:, 0] = np.cross([0.0, 0.0, 1.0], self.B)
+            N[:, 0] = np.cross(UP, B)
         return N
 
 
 def _yaw(p, v, B):
     """The yaw direction of the 18-state IMU block in world-frame error."""
-    n = np.zeros(N_STATE)
-    n[TH], n[3:6], n[6:9], n[FB] = UP, np.cross(UP, p), np.cross(UP, v), np.cross(UP, B)
-    return n
+    from ..magnav.filter import WorldError
+    return WorldError.basis(p, v, B)[:, 0]
 
 
 def _oc_transition(Phi, n0, n1):

@@ -121,6 +121,8 @@ def parse_options(options):
         raise ConfigError(f"ekf option msckf is true or false, got {opts['msckf']!r}")
     if not isinstance(opts["magnetometer"], bool):
         raise ConfigError(f"ekf option magnetometer is true or false, got {opts['magnetometer']!r}")
+    if opts["vision_after_s"] < 0:
+        raise ConfigError(f"ekf option vision_after_s must be >= 0, got {opts['vision_after_s']}")
     if opts["max_imu_gap_s"] <= 0:
         raise ConfigError(f"ekf option max_imu_gap_s must be positive, got {opts['max_imu_gap_s']}")
     return opts
@@ -245,6 +247,7 @@ class MsckfFilter:
         self.noise = ImuNoise(self.calib)
         self.recorder = recorder
         self.counters = dict.fromkeys(COUNTERS, 0)
+        self.warnings = []
         self.imu, self.counters["imu_gaps"] = _checked_imu(dataset.imu, self.opts["max_imu_gap_s"])
         init = resolve_initial(dataset, config)
         self.init = init
@@ -264,7 +267,10 @@ class MsckfFilter:
             from .field import FieldState
             self.field = FieldState(self, dataset)
             self.P = self.field.initial_covariance(init)
-            self.opts["zupt"].zupt = False      # a static frame would skip the array's samples
+            if "zupt" in config.options and self.opts["zupt"].zupt:
+                self.warnings.append("the zero-velocity update is off with the magnetometer (a static frame "
+                                     "would skip the array's samples)")
+            self.opts["zupt"].zupt = False
         else:
             self.P = variant.initial_covariance(init, self.truth)
         self.n_imu = len(self.P)               # 15, or 18 with the field B
@@ -283,7 +289,6 @@ class MsckfFilter:
         self._health = []               # (t, tracks failed, tracks tested) of each update
         slam = self.opts["slam_features"] > 0 or not self.opts["msckf"]
         self.slam = SlamMap(self, self.opts["slam_features"], self.opts["msckf"]) if slam else None
-        self.warnings = []
         if self.slam is None and variant.needs_slam_features:
             self.warnings.append(f"ekf:{variant.name} without SLAM features (slam_features=0) is the MSCKF "
                                  f"form of ekf:ri; pass --set slam_features=L")
@@ -315,7 +320,7 @@ class MsckfFilter:
         interval for the MSCKF and decoupled features, O(l^2) for coupled ones.
         """
         coupling = self.slam.propagation_coupling(Phi, Q) if self.slam else None
-        k = len(Phi)                          # the IMU block, or its first 15 rows at a static frame
+        k = len(Phi)                          # the IMU block (15, or 18 with the field)
         PI = P[:k, :].copy()
         P[:k, :] = Phi @ PI
         if coupling is not None:
@@ -771,7 +776,7 @@ class MsckfFilter:
             H, r = self.field.update_rows(k)
             if self.recorder:
                 self.recorder.update(H)
-            self._kalman(H, r, counter="mag_update_steps")
+            self._kalman(H, r, counter="mag_updates")
             self.timings["update_s"] += time.perf_counter() - t0
             self.field.next_k += 1
 

@@ -109,13 +109,31 @@ class RightInvariantError(WorldError):
 VARIANTS = {"std": WorldError, "ri": RightInvariantError}
 
 
-def step_jacobians(R, p, v, Phis, G_I, dts):
+def field_jacobian_world(R, Bw):
+    """d(R^T B)/d(world-frame error) over the 18-state block: ``[R^T [B]x, 0, 0, 0, 0, R^T]``."""
+    H = np.zeros((3, N_STATE))
+    H[:, TH] = R.T @ SO3.hat(Bw)
+    H[:, FB] = R.T
+    return H
+
+
+def initial_covariance_world(P0, R, B_I, C_B):
+    """The 18-state world-frame P at the start: ``B = R B^I``, so ``dB = -[B]x theta + R n_B``."""
+    Bw = R @ B_I
+    J = np.eye(N_STATE)[:, :15].copy()
+    J[FB, TH] = -SO3.hat(Bw)
+    P = J @ P0 @ J.T
+    P[FB, FB] += R @ C_B @ R.T
+    return Bw, P
+
+
+def step_jacobians(R, v, Phis, G_I, dts):
     """The B rows of each IMU step's 18x18 Phi and the noise map, in world-frame error.
 
     ``R, v`` (n+1) the propagated samples, ``Phis`` (n, 15, 15) their IMU Jacobians,
     ``G_I`` (n+1, 3, 3) the body gradient at each sample.  Returns ``(Phi18 (n, 18, 18),
-    Gam (n, 18, 15), W (n+1, 3), Gw (n+1, 3, 3))``: ``Gam`` maps a step's IMU noise,
-    added after the step, into the full state.
+    Gam (n, 18, 15), W (n+1, 3))``: ``Gam`` maps a step's IMU noise, added after the step,
+    into the full state.
     """
     n = len(dts)
     Gw = R @ G_I @ np.transpose(R, (0, 2, 1))
@@ -133,7 +151,7 @@ def step_jacobians(R, p, v, Phis, G_I, dts):
     Gam[:, :15, :15] = np.eye(15)
     Gam[:, FB, TH] = h * A_th[1:]
     Gam[:, FB, V] = h * A_v[1:]
-    return Phi, Gam, W, Gw
+    return Phi, Gam, W
 
 
 def interval(state, ts, gyro, accel, G_a, G_b, C_g, gravity, noise: ImuNoise):
@@ -148,7 +166,7 @@ def interval(state, ts, gyro, accel, G_a, G_b, C_g, gravity, noise: ImuNoise):
     a = ((ts - ts[0]) / (ts[-1] - ts[0]))[:, None, None]
     G_I = (1 - a) * G_a + a * G_b
     dts = np.diff(ts)
-    Phi18, Gam, W, _ = step_jacobians(R, p, v, Phis, G_I, dts)
+    Phi18, Gam, W = step_jacobians(R, v, Phis, G_I, dts)
     B1 = B0 + np.sum(0.5 * dts[:, None] * (W[:-1] + W[1:]), axis=0)
     Phi = np.eye(N_STATE)
     Q = np.zeros((N_STATE, N_STATE))
@@ -180,51 +198,40 @@ class MagInertialFilter:
         self.gravity = np.asarray(self.calib.gravity, dtype=float)
         self.noise = ImuNoise(self.calib)
         self.fit = fit_field(dataset.mag, self.calib.magnetometer)
-        if len(self.fit.t) < 2:
-            raise DatasetError("mag.csv", "fewer than two usable magnetometer samples")
+        self.fit.require(f"mi:{variant}")
         self.init = resolve_initial(dataset, config)
         self.warnings = list(self.fit.warnings)
         self.counters = {"mag_updates": 0, "mag_skipped_saturated": self.fit.skipped_saturated,
                          "mag_skipped_ill_conditioned": self.fit.skipped_ill_conditioned}
 
-    def _initialize(self, k0):
-        """State and P at fit sample ``k0``: B from the first fit, its errors from the rotation's and the fit's."""
+    def _initialize(self):
+        """State and P at the initial time, B from the fit interpolated there."""
         s = self.init
         self.R, self.p, self.v, self.bg, self.ba = s.R_GI, s.p_GI, s.v_GI, s.bg, s.ba
-        self.B = self.R @ self.fit.B_I[k0]
-        # B = R B^I: dB = -[FB]x theta + R n_B (world-frame error)
-        J = np.zeros((N_STATE, 15))
-        J[:15, :15] = np.eye(15)
-        J[FB, TH] = -SO3.hat(self.B)
-        Pw = J @ s.P0 @ J.T
-        Pw[FB, FB] += self.R @ self.fit.B_cov(k0) @ self.R.T
+        B_I, _, C = self.fit.at(s.t)
+        self.B, Pw = initial_covariance_world(s.P0, self.R, B_I, C[:3, :3])
         M = self.coords.state_map(self.p, self.v, self.B)
         self.P = M @ Pw @ M.T
+        self.t = float(s.t)
 
-    def _propagate(self, k):
-        """From fit sample k to k+1."""
-        f = self.fit
-        ts, gyro, accel = self.ds.imu.segment(f.t[k], f.t[k + 1])
-        C_g = 0.5 * (f.cov[k, 3:, 3:] + f.cov[k + 1, 3:, 3:])
+    def _propagate(self, t):
+        """To time t, the gradient interpolated between the fits around the interval."""
+        ts, gyro, accel = self.ds.imu.segment(self.t, t)
+        (_, G_a, C_a), (_, G_b, C_b) = self.fit.at(self.t), self.fit.at(t)
         M0 = self.coords.state_map(self.p, self.v, self.B)
         self.R, self.p, self.v, self.B, Phi, Q = interval(
-            (self.R, self.p, self.v, self.bg, self.ba, self.B), ts, gyro, accel, f.G_I[k], f.G_I[k + 1], C_g,
-            self.gravity, self.noise)
+            (self.R, self.p, self.v, self.bg, self.ba, self.B), ts, gyro, accel, G_a, G_b,
+            0.5 * (C_a[3:, 3:] + C_b[3:, 3:]), self.gravity, self.noise)
         M1 = self.coords.state_map(self.p, self.v, self.B)
         Phi_c = M1 @ Phi @ np.linalg.inv(M0)
         self.P = Phi_c @ self.P @ Phi_c.T + M1 @ Q @ M1.T
-
-    def H_world(self):
-        H = np.zeros((3, N_STATE))
-        H[:, TH] = self.R.T @ SO3.hat(self.B)
-        H[:, FB] = self.R.T
-        return H
+        self.t = float(t)
 
     def _update(self, k):
         y = self.fit.B_I[k]
-        C = self.fit.B_cov(k)
+        C = self.fit.cov[k, :3, :3]
         M = self.coords.state_map(self.p, self.v, self.B)
-        H = self.H_world() @ np.linalg.inv(M)
+        H = field_jacobian_world(self.R, self.B) @ np.linalg.inv(M)
         res = y - self.R.T @ self.B
         PHt = self.P @ H.T
         S = H @ PHt + C
@@ -242,22 +249,30 @@ class MagInertialFilter:
         Minv = np.linalg.inv(self.coords.state_map(self.p, self.v, self.B))[0:6]
         return Minv @ self.P @ Minv.T
 
+    def world_covariance(self):
+        """P in world-frame error (theta, p, v, b_g, b_a, B), whatever the variant's coordinates."""
+        Minv = np.linalg.inv(self.coords.state_map(self.p, self.v, self.B))
+        return Minv @ self.P @ Minv.T
+
     def run(self):
+        """Every array sample after the start is an update, every camera frame an output row (the
+        state propagated to it when it falls between samples)."""
         f = self.fit
-        k0 = int(np.searchsorted(f.t, self.init.t - 1e-9))
-        if k0 >= len(f.t) - 1:
-            raise DatasetError("mag.csv", f"no magnetometer sample after the initial time {self.init.t:.3f} s")
-        t_imu = self.ds.imu.t
-        self._initialize(k0)
-        out_t = set(np.round(np.asarray(self.ds.frame_times), 9).tolist())
-        rows = [self._row(f.t[k0])]
-        for k in range(k0, len(f.t) - 1):
-            if f.t[k + 1] > t_imu[-1] + 1e-9:
-                break
-            self._propagate(k)
-            self._update(k + 1)
-            if round(float(f.t[k + 1]), 9) in out_t:
-                rows.append(self._row(f.t[k + 1]))
+        self._initialize()
+        end = float(self.ds.imu.t[-1]) + 1e-9
+        frames = np.asarray(self.ds.frame_times, dtype=float)
+        events = sorted([(float(t), 0, k) for k, t in enumerate(f.t) if self.t + 1e-9 < t <= end]
+                        + [(float(t), 1, -1) for t in frames if self.t + 1e-9 < t <= end])
+        if not any(kind == 0 for _, kind, _ in events):
+            raise DatasetError("mag.csv", f"no magnetometer sample after the initial time {self.t:.3f} s")
+        rows = [self._row(self.t)]
+        for t, kind, k in events:
+            if t > self.t + 1e-12:
+                self._propagate(t)
+            if kind == 0:
+                self._update(k)
+            else:
+                rows.append(self._row(t))
         self._check_gradient()
         cols = list(zip(*rows))
         est = Estimate(np.array(cols[0]), np.array(cols[1]), np.array(cols[2]), np.array(cols[3]),

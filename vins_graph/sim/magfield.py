@@ -71,7 +71,7 @@ class MagScene:
                                - np.einsum("nk,nki,nkj->nij", 15 * mr * inv5 * inv_d ** 2, r, r))
         return B, G
 
-    def field(self, p):
+    def field_at(self, p):
         return self.field_and_gradient(p)[0]
 
     def transformed(self, R_w, t_w):

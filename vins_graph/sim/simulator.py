@@ -284,7 +284,7 @@ def _magnetometer(cfg, array, t, state, rng):
     R, p = state.R_GI[idx], state.p_GI[idx]
     r = np.asarray(array.offsets_m)
     at = p[:, None, :] + np.einsum("nij,kj->nki", R, r)                      # (N, J, 3) sensor positions in G
-    B_G = scene.field(at.reshape(-1, 3)).reshape(len(idx), len(r), 3)
+    B_G = scene.field_at(at.reshape(-1, 3)).reshape(len(idx), len(r), 3)
     B_I = np.einsum("nji,nkj->nki", R, B_G)
     B_I += cfg.mag_noise_uT * rng["mag"].standard_normal(B_I.shape) if cfg.imu_noise else 0.0
     # a real sensor clips at its range; the reader skips such samples

@@ -163,7 +163,7 @@ class FixedLagSmoother:
                               "calibration's array); simulate with --mag-scene")
         if self.opts.ground_truth_linearization and dataset.magfield is None:
             raise ConfigError("ground_truth_linearization with the magnetometer needs the true field (magfield.csv)")
-        fit = fit_field(dataset.mag, dataset.calibration.magnetometer)
+        fit = fit_field(dataset.mag, dataset.calibration.magnetometer).require(f"smoother:{self.mode.name}")
         self.counters.update(mag_skipped_saturated=fit.skipped_saturated,
                              mag_skipped_ill_conditioned=fit.skipped_ill_conditioned)
         self.warnings = list(fit.warnings)
@@ -173,23 +173,16 @@ class FixedLagSmoother:
         """The variables of keyframe k: X, V, B, and M with the magnetometer."""
         return keyframe_keys(k) + ([M(k)] if self.mag_fit is not None else [])
 
-    def _fit_at(self, t):
-        """The array fit's (B^I, G^I, covariance) at keyframe time t (interpolated between samples)."""
-        f = self.mag_fit
-        j = int(np.clip(np.searchsorted(f.t, t), 1, len(f.t) - 1))
-        a = float(np.clip((t - f.t[j - 1]) / (f.t[j] - f.t[j - 1]), 0.0, 1.0))
-        return tuple((1 - a) * x[j - 1] + a * x[j] for x in (f.B_I, f.G_I, f.cov))
-
     def _add_magnetic(self, k, kp):
         """M(k) from the fitted field at the predicted pose, its field factor and the gradient factor from kp."""
         from factors.magnetic import gradient_factor_covariance, mag_field_factor, mag_gradient_factor
-        z, G, C = self._fit_at(self.times[k])
+        z, G, C = self.mag_fit.at(self.times[k])
         T = self.values.atPose3(X(k))
         R = T.rotation().matrix()
         self.values.insert(M(k), R @ z)
         added = [(k, mag_field_factor(X(k), M(k), z, C[:3, :3]))]
         if kp is not None:
-            zp, Gp, Cp = self._fit_at(self.times[kp])
+            zp, Gp, Cp = self.mag_fit.at(self.times[kp])
             Tp = self.values.atPose3(X(kp))
             cov = gradient_factor_covariance(Tp.rotation().matrix(), R, T.translation() - Tp.translation(),
                                              Cp[3:, 3:], C[3:, 3:])
