@@ -80,7 +80,7 @@ def test_heading_invariance_and_world_transform(medium):
     a0, b0 = _initial(medium, 0.1), _initial(medium, 30.0)
     a = run_method("smoother:invariant", medium, RunConfig(initial=a0, options=MAG)).estimate
     b = run_method("smoother:invariant", medium, RunConfig(initial=b0, options=MAG)).estimate
-    assert np.linalg.norm(a.p_GI - b.p_GI, axis=1).max() < 1e-5         # measured 3.3e-7 m
+    assert np.linalg.norm(a.p_GI - b.p_GI, axis=1).max() < 1e-5         # measured 1.3e-7 m
     R_w, t_w = Rotation.from_rotvec([0, 0, 0.8]).as_matrix(), np.array([2.0, -4.0, 1.0])
     c = run_method("smoother:invariant", medium.transformed_world(R_w, t_w),
                    RunConfig(initial=a0.transformed(R_w, t_w), options=MAG)).estimate
