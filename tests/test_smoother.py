@@ -5,13 +5,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from helpers_smoother import all_factors, batch_gap
 from vins_graph.errors import DatasetError
 from vins_graph.estimators import RunConfig, available_methods, resolve_initial, run_method
 from vins_graph.io import ImuData
 from vins_graph.sim import SimConfig, simulate
 from vins_graph.smoother.baselines import initial_prior_factor
 from vins_graph.smoother.problem import keyframe_keys
-from vins_graph.smoother.window import FixedLagSmoother, Layout
+from vins_graph.smoother.window import FixedLagSmoother
 
 
 @pytest.fixture(scope="module")
@@ -29,53 +30,19 @@ def test_methods_are_registered():
         assert m in available_methods()
 
 
-def _all_factors(sm):
-    smart = list(sm.tracks.factors())
-    for ev in sm.history:
-        if ev[0] == "marginalize":
-            smart += [f for f in ev[2] if not isinstance(f, gtsam.CombinedImuFactor)]
-    return [e[1] for e in sm.history if e[0] == "factor"] + smart
-
-
 @pytest.mark.parametrize("mode", ["std", "invariant"])
 def test_marginalization_is_exact_at_ground_truth_linearization(short, mode):
     sm = FixedLagSmoother(short, _initial(short), mode,
                           {"ground_truth_linearization": True, "lag": 3, "keep_factors": True}).run()
-    keys = [k for i in range(len(sm.schedule)) for k in keyframe_keys(i)]
-    lay = Layout(keys)
-    wk = sm.window_keys()
-    iw = lay.idx(wk)
-    dw = np.concatenate([sm.delta[k] for k in wk])
-    Sw = np.linalg.inv(sm.last_H)[-len(iw):, -len(iw):]
-
-    def batch_gap(factors):
-        graph = gtsam.NonlinearFactorGraph()
-        for f in factors:
-            graph.add(f)
-        order = gtsam.Ordering()
-        for k in keys:
-            order.push_back(k)
-        H, eta = graph.linearize(sm.truth).hessian(order)
-        g = -eta.ravel()
-        p0 = sm.prior0
-        d, J = sm.mode.local(p0.keys, p0.ref, sm.truth)
-        i = lay.idx(p0.keys)
-        H[np.ix_(i, i)] += J.T @ p0.H @ J
-        g[i] += J.T @ (p0.g + p0.H @ d)
-        dx, Sigma = -np.linalg.solve(H, g), np.linalg.inv(H)
-        rel = np.linalg.norm(dw - dx[iw]) / np.linalg.norm(dx[iw])
-        rel_cov = np.linalg.norm(Sw - Sigma[np.ix_(iw, iw)]) / np.linalg.norm(Sigma[np.ix_(iw, iw)])
-        return rel, rel_cov
-
-    factors = _all_factors(sm)
-    rel, rel_cov = batch_gap(factors)
+    factors = all_factors(sm)
+    rel, rel_cov = batch_gap(sm, factors)
     assert rel < 1e-6 and rel_cov < 1e-6, (rel, rel_cov)
     # the comparison sees double counting: one absorbed smart factor counted twice moves the solution
     absorbed = [f for ev in sm.history if ev[0] == "marginalize" for f in ev[2]
                 if isinstance(f, gtsam.SmartProjectionPoseFactorCal3_S2)]
     assert absorbed
     worst = max(absorbed, key=lambda f: len(f.keys()))
-    rel2, rel_cov2 = batch_gap(factors + [worst])
+    rel2, rel_cov2 = batch_gap(sm, factors + [worst])
     assert rel2 > 1e-3 or rel_cov2 > 1e-3, (rel2, rel_cov2)
 
 
@@ -87,7 +54,7 @@ def test_lag_beyond_run_length_equals_batch_lm():
     graph = gtsam.NonlinearFactorGraph()
     prior, _ = initial_prior_factor(sm.initial)
     graph.add(prior)
-    for f in _all_factors(sm):
+    for f in all_factors(sm):
         graph.add(f)
     start = gtsam.Values()
     params = gtsam.LevenbergMarquardtParams()

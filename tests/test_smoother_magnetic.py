@@ -4,11 +4,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from helpers_smoother import all_factors, batch_gap
 from vins_graph.cli import main
 from vins_graph.estimators import RunConfig, resolve_initial, run_method
 from vins_graph.eval.evaluate import evaluate
 from vins_graph.sim import SimConfig, simulate
-from vins_graph.smoother.window import FixedLagSmoother, Layout
+from vins_graph.smoother.window import FixedLagSmoother
 
 MAG = {"magnetometer": True}
 
@@ -34,36 +35,14 @@ def test_marginalization_stays_exact(short, mode):
     sm = FixedLagSmoother(short, _initial(short), mode,
                           {**MAG, "ground_truth_linearization": True, "lag": 3, "keep_factors": True}).run()
     assert sum(1 for e in sm.history if e[0] == "marginalize") >= 10
-    keys = [k for i in range(len(sm.schedule)) for k in sm._kf_keys(i)]
-    lay = Layout(keys)
-    wk = sm.window_keys()
-    iw = lay.idx(wk)
-    dw = np.concatenate([sm.delta[k] for k in wk])
-    Sw = np.linalg.inv(sm.last_H)
-    smart = list(sm.tracks.factors())
-    for ev in sm.history:
-        if ev[0] == "marginalize":
-            smart += [f for f in ev[2] if isinstance(f, gtsam.SmartProjectionPoseFactorCal3_S2)]
-    factors = [e[1] for e in sm.history if e[0] == "factor"] + smart
+    factors = all_factors(sm)
     magnetic = [f for f in factors if isinstance(f, gtsam.CustomFactor)]
-    assert len(magnetic) >= 2 * len(sm.schedule) - 1
-    graph = gtsam.NonlinearFactorGraph()
-    for f in factors:
-        graph.add(f)
-    order = gtsam.Ordering()
-    for k in keys:
-        order.push_back(k)
-    H, eta = graph.linearize(sm.truth).hessian(order)
-    g = -eta.ravel()
-    p0 = sm.prior0
-    d, J = sm.mode.local(p0.keys, p0.ref, sm.truth)
-    i = lay.idx(p0.keys)
-    H[np.ix_(i, i)] += J.T @ p0.H @ J
-    g[i] += J.T @ (p0.g + p0.H @ d)
-    dx, Sigma = -np.linalg.solve(H, g), np.linalg.inv(H)
-    assert np.linalg.norm(dw - dx[iw]) / np.linalg.norm(dx[iw]) < 1e-6
-    Sw = Sw[np.ix_(Layout(sm.last_keys).idx(wk), Layout(sm.last_keys).idx(wk))]
-    assert np.linalg.norm(Sw - Sigma[np.ix_(iw, iw)]) / np.linalg.norm(Sigma[np.ix_(iw, iw)]) < 1e-6
+    assert len(magnetic) == 2 * len(sm.schedule) - 1           # a field factor each, a gradient factor between
+    rel, rel_cov = batch_gap(sm, factors)
+    assert rel < 1e-6 and rel_cov < 1e-6, (rel, rel_cov)
+    # and the comparison would see a magnetic factor counted twice
+    rel2, rel_cov2 = batch_gap(sm, factors + magnetic[-2:])
+    assert rel2 > 1e-3 or rel_cov2 > 1e-3, (rel2, rel_cov2)
 
 
 @pytest.mark.parametrize("mode", ["fej", "invariant", "oc"])
