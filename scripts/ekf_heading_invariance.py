@@ -13,12 +13,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import vins_graph._threads  # noqa: E402,F401  (one BLAS thread per process)
+from vins_graph.study.reproduce import map_jobs  # noqa: E402
 
 VARIANTS = ("std", "fej", "fejt", "fej2", "oc", "ri", "dri_naive", "dri_fej", "dri_sw", "dli_naive", "dli_fej")
 
@@ -52,11 +52,7 @@ def main(argv=None):
     options = parse_options(args.set)
     names = [v for v in args.variants.split(",") if v]
     jobs = [(n, args.duration, args.seed, options, args.trajectory) for n in names]
-    if args.jobs > 1:
-        with ProcessPoolExecutor(args.jobs) as pool:
-            rows = list(pool.map(one_variant, *zip(*jobs)))
-    else:
-        rows = [one_variant(*j) for j in jobs]
+    rows = map_jobs(one_variant, jobs, args.jobs)
     opts = ", ".join(f"{k}={v}" for k, v in options.items()) or "MSCKF only"
     print(f"{args.trajectory} {args.duration:g} s, seed {args.seed}, {opts}")
     print(f"{'variant':10s} {'max |p(0.1 deg) - p(30 deg)| m':>31s} {'min yaw sigma / initial (10 deg)':>33s}")

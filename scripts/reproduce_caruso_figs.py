@@ -24,12 +24,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import vins_graph._threads  # noqa: E402,F401  (one BLAS thread per process)
+from vins_graph.study.reproduce import map_jobs  # noqa: E402
 
 SIGMAS = (0.1, 1.0, 5.0, 20.0, 60.0)
 METHODS = ("mvins:std", "mvins:ri", "mvins:oc")
@@ -72,11 +72,7 @@ def _run(args):
     from vins_graph.study.plots import pyplot, save_figure
     methods, missing = split_registered(split_method_list(args.methods))
     jobs = [(m, s, args.trajectory, args.duration, args.seed, args.vision_after) for m in methods for s in SIGMAS]
-    if args.jobs > 1:
-        with ProcessPoolExecutor(args.jobs) as pool:
-            rows = list(pool.map(one_run, *zip(*jobs)))
-    else:
-        rows = [one_run(*j) for j in jobs]
+    rows = map_jobs(one_run, jobs, args.jobs)
     runs = {(m, s): (t, x, sig) for m, s, t, x, sig in rows}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

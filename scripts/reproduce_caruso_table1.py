@@ -33,13 +33,13 @@ from __future__ import annotations
 import argparse
 import csv
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 import vins_graph._threads  # noqa: E402,F401  (one BLAS thread per process)
+from vins_graph.study.reproduce import map_jobs  # noqa: E402
 
 TRAJECTORIES = ("circle", "figure8", "sine3d", "udel_gore", "euroc_V1_01_easy")
 METHODS = ("mvins:std", "mvins:ri", "mvins:oc", "smoother:invariant[magnetometer=true]")
@@ -92,11 +92,7 @@ def fig4(label, spec, duration, seed, methods, runs, jobs):
     import numpy as np
     methods = [m for m in methods if m != SMOOTHER]
     tasks = [(spec, duration, seed + i, m, SIGMAS[0]) for m in methods for i in range(runs)]
-    if jobs > 1:
-        with ProcessPoolExecutor(jobs) as pool:
-            rows = list(pool.map(fig4_run, *zip(*tasks)))
-    else:
-        rows = [fig4_run(*t) for t in tasks]
+    rows = map_jobs(fig4_run, tasks, jobs)
     out = {}
     for m in methods:
         mine = [r for r in rows if r["method"] == m]
@@ -153,11 +149,7 @@ def _run(args):
     methods, missing = split_registered(split_method_list(args.methods))
     jobs = [(label, spec, args.duration if label in BUILTIN_TRAJECTORIES else None, args.seed, m, s)
             for label, spec in trajectories for m in methods for s in SIGMAS]
-    if args.jobs > 1:
-        with ProcessPoolExecutor(args.jobs) as pool:
-            rows = list(pool.map(one_run, *zip(*jobs)))
-    else:
-        rows = [one_run(*j) for j in jobs]
+    rows = map_jobs(one_run, jobs, args.jobs)
     res = {(r["trajectory"], r["method"], r["sigma_deg"]): r for r in rows}
     published = read_published()
     labels = [lab for lab, _ in trajectories]

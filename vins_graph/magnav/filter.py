@@ -245,14 +245,13 @@ class MagInertialFilter:
         self.P = 0.5 * (self.P + self.P.T)
         self.counters["mag_updates"] += 1
 
-    def pose_covariance(self):
-        Minv = np.linalg.inv(self.coords.state_map(self.p, self.v, self.B))[0:6]
+    def world_covariance(self, rows=slice(None)):
+        """P in world-frame error (theta, p, v, b_g, b_a, B), whatever the variant's coordinates."""
+        Minv = np.linalg.inv(self.coords.state_map(self.p, self.v, self.B))[rows]
         return Minv @ self.P @ Minv.T
 
-    def world_covariance(self):
-        """P in world-frame error (theta, p, v, b_g, b_a, B), whatever the variant's coordinates."""
-        Minv = np.linalg.inv(self.coords.state_map(self.p, self.v, self.B))
-        return Minv @ self.P @ Minv.T
+    def pose_covariance(self):
+        return self.world_covariance(slice(0, 6))
 
     def run(self):
         """Every array sample after the start is an update, every camera frame an output row (the

@@ -151,6 +151,7 @@ class FixedLagSmoother:
         self.last_H = None
         self._graph, self._graph_ident = None, None
         self._cov_factor = None
+        self.warnings: list[str] = []
         self.mag_factors: dict[int, list] = {}     # k -> magnetic factors whose oldest keyframe is k
         self.mag_fit = self._magnetometer(dataset) if self.opts.magnetometer else None
 
@@ -166,7 +167,7 @@ class FixedLagSmoother:
         fit = fit_field(dataset.mag, dataset.calibration.magnetometer).require(f"smoother:{self.mode.name}")
         self.counters.update(mag_skipped_saturated=fit.skipped_saturated,
                              mag_skipped_ill_conditioned=fit.skipped_ill_conditioned)
-        self.warnings = list(fit.warnings)
+        self.warnings.extend(fit.warnings)
         return fit
 
     def _kf_keys(self, k):

@@ -29,6 +29,15 @@ def resolve_trajectories(names, folder):
     return out
 
 
+def map_jobs(fn, tasks, jobs=1):
+    """``[fn(*t) for t in tasks]``, in worker processes when ``jobs > 1`` (results in task order)."""
+    if jobs > 1 and len(tasks) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+        with ProcessPoolExecutor(jobs) as pool:
+            return list(pool.map(fn, *zip(*tasks)))
+    return [fn(*t) for t in tasks]
+
+
 def reproduction_parser(description, *, out, runs, duration, methods):
     """The arguments every reproduction script takes; ``runs`` is (default, the thesis' count)."""
     import argparse
