@@ -31,10 +31,13 @@ import numpy as np
 
 from vins_graph.lie import SO3
 
+from .triangulation import BEHIND_CAMERA, DEGENERATE, VALID, triangulate
 
-def _poses(values, keys):
-    """(R (n, 3, 3), t (n, 3)) of the pose keys, each looked up once."""
-    uniq, inv = np.unique(np.asarray(keys, dtype=np.uint64), return_inverse=True)
+
+def _poses(values, keys, unique=None):
+    """(R (n, 3, 3), t (n, 3)) of the pose keys, each looked up once (``unique``: np.unique's
+    (values, inverse) of the keys, when the caller has it)."""
+    uniq, inv = unique if unique is not None else np.unique(np.asarray(keys, dtype=np.uint64), return_inverse=True)
     poses = [values.atPose3(int(k)) for k in uniq]
     R = np.array([p.rotation().matrix() for p in poses])
     t = np.array([p.translation() for p in poses])
@@ -57,89 +60,147 @@ def _project(K, R_BC, t_BC, R, t, P):
     return u, D, q, z
 
 
-def smart_fej_system(tracks, lin, cur, calib, layout):
-    """Dense (H, g) over ``layout`` of smart factors linearized FEJ-style.
+def triangulate_tracks(tracks, values, calib, triangulation):
+    """(points (nt, 3), statuses (nt,)) of the tracks' points at ``values``, all at once
+    (:func:`factors.triangulation.triangulate`)."""
+    K, R_BC, t_BC, _ = calib
+    if not tracks:
+        return np.zeros((0, 3)), np.zeros(0, dtype=int)
+    keys = [k for _, ks, _ in tracks for k in ks]
+    track = np.repeat(np.arange(len(tracks)), [len(ks) for _, ks, _ in tracks])
+    R, t = _poses(values, keys)
+    return triangulate(track, len(tracks), R @ R_BC, t + R @ t_BC, np.concatenate([uv for _, _, uv in tracks]), K,
+                       triangulation)
+
+
+def smart_fej_system(tracks, lin, cur, calib, layout, triangulation, points=None):
+    """Dense (H, g) over ``layout`` of smart factors linearized FEJ-style, and each track's status.
 
     ``tracks``: list of (factor, keys, uv) with ``uv`` (m, 2) undistorted pixels;
-    ``calib`` = (K5, R_BC, t_BC, sigma) with K5 = (fx, fy, skew, cx, cy).
-    Degenerate, outlier or behind-camera tracks contribute nothing
-    (ZERO_ON_DEGENERACY), as in gtsam.
+    ``calib`` = (K5, R_BC, t_BC, sigma) with K5 = (fx, fy, skew, cx, cy);
+    ``triangulation``: :class:`factors.triangulation.TriangulationParams`.
+    Each point is triangulated afresh at ``cur`` (:func:`triangulate_tracks`, GTSAM's
+    ``triangulateSafe`` for all tracks at once), or ``points`` gives that result.
+    ``lin`` may be ``cur`` (no frozen variable), and then (H, g) is what GTSAM's smart
+    factors give there.  Degenerate, outlier or behind-camera tracks contribute nothing
+    (ZERO_ON_DEGENERACY), as in gtsam.  The statuses are
+    :data:`factors.triangulation.STATUS_NAMES` codes.
     """
     K, R_BC, t_BC, sigma = calib
     H = np.zeros((layout.dim, layout.dim))
     g = np.zeros(layout.dim)
-    rows = []
-    for factor, keys, uv in tracks:
-        # gtsam reuses a smart factor's last triangulation while every camera moved less than an
-        # element-wise threshold; a world rotation can flip that decision.  Triangulating at the
-        # lin poses first makes the point at ``cur`` a fresh triangulation whenever they differ,
-        # which keeps the estimates exactly equivariant (tests/test_smoother.py).
-        factor.point(lin)
-        p_cur = factor.point(cur)
-        if p_cur.valid():
-            rows.append((keys, uv, p_cur.get()))
-    if not rows:
-        return H, g
-    keys = [k for r in rows for k in r[0]]
-    track = np.concatenate([np.full(len(r[0]), i) for i, r in enumerate(rows)])
-    z_meas = np.concatenate([r[1] for r in rows])
-    P = np.array([r[2] for r in rows])[track]
-    R_l, t_l = _poses(lin, keys)
-    R_c, t_c = _poses(cur, keys)
-    _, D, q, z_l = _project(K, R_BC, t_BC, R_l, t_l, P)
-    u_c, _, _, z_c = _project(K, R_BC, t_BC, R_c, t_c, P)
-    ok_track = np.ones(len(rows), bool)
-    ok_track[track[(z_l <= 0) | (z_c <= 0)]] = False          # cheirality: drop the whole track
-    A_w = R_BC.T @ SO3.hat_batch(q)                            # R_BC^T [q]x
-    F = np.concatenate([D @ A_w, -D @ R_BC.T], axis=2) / sigma                   # (N, 2, 6)
-    E = D @ (R_BC.T @ np.transpose(R_l, (0, 2, 1))) / sigma                       # R_BC^T R^T -> (N, 2, 3)
-    r = (u_c - z_meas) / sigma
-    finite = np.isfinite(F).all(axis=(1, 2)) & np.isfinite(E).all(axis=(1, 2)) & np.isfinite(r).all(axis=1)
-    ok_track[track[~finite]] = False
-    # a dropped track's rows are zeroed, not just masked: the sums below are matrix products, in which
-    # an inf or NaN would reach every other track (0 * inf)
-    keep = ok_track[track]
-    F = np.where(keep[:, None, None], F, 0.0)
-    E = np.where(keep[:, None, None], E, 0.0)
-    r = np.where(keep[:, None], r, 0.0)
-    Ft, Et = np.transpose(F, (0, 2, 1)), np.transpose(E, (0, 2, 1))
-    nt = len(rows)
-    n_obs = len(track)
-    # per-track sums as matrix products with the (track x observation) incidence matrix
-    S = np.zeros((nt, n_obs))
-    S[track, np.arange(n_obs)] = 1.0
-    EtE = (S @ (Et @ E).reshape(n_obs, 9)).reshape(nt, 3, 3)
-    Etr = S @ (Et @ r[:, :, None])[:, :, 0]
-    ev = np.linalg.eigvalsh(EtE)
-    good = ok_track & (ev[:, 0] > 1e-12 * ev[:, 2])                  # condition number below 1e12
-    M = np.zeros_like(EtE)
-    M[good] = np.linalg.inv(EtE[good])
+    if not tracks:
+        return H, g, np.zeros(0, dtype=int)
+    points, status = triangulate_tracks(tracks, cur, calib, triangulation) if points is None else points
+    status = status.copy()
+    rows = np.flatnonzero(status == VALID)
+    if not len(rows):
+        return H, g, status
+    keys = [k for i in rows for k in tracks[i][1]]
+    track = np.repeat(np.arange(len(rows)), [len(tracks[i][1]) for i in rows])
+    z_meas = np.concatenate([tracks[i][2] for i in rows])
+    uniq, inv = np.unique(np.asarray(keys, dtype=np.uint64), return_inverse=True)
+    R_c, t_c = _poses(cur, keys, (uniq, inv))
+    R_l, t_l = (R_c, t_c) if lin is cur else _poses(lin, keys, (uniq, inv))
+    offsets = np.array([layout.offset[int(k)] for k in uniq])[inv]
+    Hk, gk, blk, behind, degenerate = _schur(K, R_BC, t_BC, sigma, track, len(rows), offsets, R_l, t_l,
+                                            R_c, t_c, points[rows][track], z_meas, lin is cur)
+    status[rows[behind]] = BEHIND_CAMERA
+    status[rows[degenerate]] = DEGENERATE
+    if len(blk):
+        H[np.ix_(blk, blk)] += Hk
+        g[blk] += gk
+    return H, g, status
+
+
+def _cm(x):
+    """Component-major copy: (n, ...) -> (..., n), contiguous."""
+    return np.ascontiguousarray(np.moveaxis(x, 0, -1))
+
+
+def _schur(K, R_BC, t_BC, sigma, track, nt, offsets, R_l, t_l, R_c, t_c, P, z_meas, same):
+    """The point-eliminated system of ``nt`` tracks (views consecutive per track) on their pose blocks.
+
+    Returns (Hk, gk, blk, behind, degenerate): Hk, gk over the rows ``blk`` of the layout, and the
+    tracks dropped as behind a camera (at either set of poses) or as degenerate (a non-finite
+    Jacobian or residual, or an ill-conditioned point block).  Component-major arrays throughout (numpy is slow on stacks of tiny matrices);
+    per-track and per-key sums are one ``reduceat`` each.
+    """
+    fx, fy, sk, cx, cy = K
+    n = len(track)
+    Rl, tl, Pc = _cm(R_l), _cm(t_l), _cm(P)                   # (3, 3, n), (3, n), (3, n)
+    d = Pc - tl
+    q = np.stack([Rl[0, i] * d[0] + Rl[1, i] * d[1] + Rl[2, i] * d[2] for i in range(3)])   # R^T (P - t)
+    qc = q - t_BC[:, None]
+    pc = [R_BC[0, i] * qc[0] + R_BC[1, i] * qc[1] + R_BC[2, i] * qc[2] for i in range(3)]   # R_BC^T (q - t_BC)
+    z_l = pc[2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        iz = 1.0 / z_l
+        a = fx * pc[0] + sk * pc[1]
+        u = np.stack([a * iz + cx, fy * pc[1] * iz + cy])
+        if same:
+            z_c = z_l
+        else:
+            Rc, tc = _cm(R_c), _cm(t_c)
+            dc = Pc - tc
+            qq = np.stack([Rc[0, i] * dc[0] + Rc[1, i] * dc[1] + Rc[2, i] * dc[2] for i in range(3)]) - t_BC[:, None]
+            pcc = [R_BC[0, i] * qq[0] + R_BC[1, i] * qq[1] + R_BC[2, i] * qq[2] for i in range(3)]
+            z_c = pcc[2]
+            u = np.stack([(fx * pcc[0] + sk * pcc[1]) / z_c + cx, fy * pcc[1] / z_c + cy])
+        r = (u - z_meas.T) / sigma                                                    # (2, n)
+        # d pi / d p_C (2 x 3) times R_BC^T: the derivative by the body-frame point q, whitened
+        D0 = np.stack([fx * iz, sk * iz, -a * iz * iz])
+        D1 = np.stack([np.zeros(n), fy * iz, -fy * pc[1] * iz * iz])
+        C = np.stack([np.stack([(D[0] * R_BC[j, 0] + D[1] * R_BC[j, 1] + D[2] * R_BC[j, 2]) for j in range(3)])
+                      for D in (D0, D1)]) / sigma                                     # (2, 3, n)
+    # F = C [[q]x, -I] (pose: body-side rotation, then translation), E = C R^T (point)
+    Cq = np.stack([C[:, 1] * q[2] - C[:, 2] * q[1], C[:, 2] * q[0] - C[:, 0] * q[2],
+                   C[:, 0] * q[1] - C[:, 1] * q[0]], axis=1)                           # C [q]x, (2, 3, n)
+    F = np.concatenate([Cq, -C], axis=1)                                              # (2, 6, n)
+    E = np.stack([C[:, 0] * Rl[j, 0] + C[:, 1] * Rl[j, 1] + C[:, 2] * Rl[j, 2] for j in range(3)], axis=1)
+    starts = np.flatnonzero(np.r_[True, track[1:] != track[:-1]])
+    behind = np.add.reduceat(((z_l <= 0) | (z_c <= 0)).astype(float), starts) > 0
+    finite = np.isfinite(F).all(axis=(0, 1)) & np.isfinite(E).all(axis=(0, 1)) & np.isfinite(r).all(axis=0)
+    bad = behind | (np.add.reduceat((~finite).astype(float), starts) > 0)
+    # a dropped track's views are zeroed, not just masked: the sums below would carry an inf or NaN
+    keep = ~bad[track]
+    F[:, :, ~keep] = 0.0
+    E[:, :, ~keep] = 0.0
+    r[:, ~keep] = 0.0
+    # per-track sums: E^T E and E^T r
+    EtE = (E[:, :, None] * E[:, None, :]).sum(axis=0).reshape(9, n)
+    Etr = (E * r[:, None]).sum(axis=0)
+    tsum = np.add.reduceat(np.concatenate([EtE, Etr]), starts, axis=1)                 # (12, nt)
+    A = np.moveaxis(tsum[:9].reshape(3, 3, nt), 2, 0)
+    ev = np.linalg.eigvalsh(A)
+    good = ~bad & (ev[:, 0] > 1e-12 * ev[:, 2])                  # condition number below 1e12
+    degenerate = ~behind & ~good
+    M = np.zeros_like(A)
+    M[good] = np.linalg.inv(A[good])
     use = good[track]
-    W = Ft @ E                                                # F^T E (N, 6, 3)
-    # per-key sums likewise: a key's diagonal block is the sum of F^T F over its observations, and
-    # the point-elimination term of every pair of views in a track is -(sum_a W_a) M (sum_b W_b)^T
-    # with the views placed at their keys
-    kidx = np.array([layout.offset[k] for k in keys])
-    ukeys, kpos = np.unique(kidx, return_inverse=True)
-    Kinc = np.zeros((len(ukeys), n_obs))
-    Kinc[kpos[use], np.flatnonzero(use)] = 1.0
-    FtF = Kinc @ (Ft @ F).reshape(n_obs, 36)
-    ga = (Ft @ r[:, :, None] - W @ (M[track] @ Etr[track][:, :, None]))[:, :, 0]
-    ga = Kinc @ ga
-    blk = (ukeys[:, None] + np.arange(6)).ravel()            # the rows/columns the keys occupy
-    Hk = np.zeros((len(ukeys) * 6, len(ukeys) * 6))
-    d6 = (6 * np.arange(len(ukeys)))[:, None, None]
-    Hk[d6 + np.arange(6)[None, :, None], d6 + np.arange(6)[None, None, :]] = FtF.reshape(-1, 6, 6)
-    G = np.zeros((len(ukeys) * 6, 3 * nt))                   # (key rows) x (track point columns)
+    v = np.einsum("nij,jn->in", M, tsum[9:])[:, track]                                # M_t E_t^T r_t per view, (3, n)
+    W = (F[:, :, None] * E[:, None, :]).sum(axis=0)                                   # F^T E, (6, 3, n)
+    FtF = (F[:, :, None] * F[:, None, :]).sum(axis=0).reshape(36, n)
+    ga = (F * r[:, None]).sum(axis=0) - (W * v[None]).sum(axis=1)                     # (6, n)
+    # per-key sums of F^T F and of the gradient
+    ukeys, kpos = np.unique(offsets, return_inverse=True)
+    order = np.argsort(kpos, kind="stable")
+    kst = np.flatnonzero(np.r_[True, np.diff(kpos[order]) != 0])
+    ksum = np.add.reduceat(np.concatenate([FtF, ga])[:, order] * use[order], kst, axis=1)   # (42, nk)
+    nk = len(ukeys)
+    Hk = np.zeros((6 * nk, 6 * nk))
+    d6 = 6 * np.arange(nk)
+    for i in range(6):
+        Hk[d6 + i, (d6[:, None] + np.arange(6)).T] = ksum[6 * i:6 * i + 6]
+    gk = ksum[36:].T.ravel()
+    # the point elimination: -sum over tracks of (sum_a W_a) M (sum_b W_b)^T, the views at their keys
+    # G (track, point axis, key rows) holds each view's W^T at its track and key (summed, should a
+    # track see a key twice)
     obs = np.flatnonzero(use)
-    at = ((6 * kpos[obs])[:, None, None] + np.arange(6)[None, :, None],
-          (3 * track[obs])[:, None, None] + np.arange(3)[None, None, :])
-    if np.unique(track[obs] * len(ukeys) + kpos[obs]).size == obs.size:
-        G[at] = W[obs]
-    else:                                                    # a key seen twice in one track
-        np.add.at(G, at, W[obs])
-    GM = np.transpose(np.transpose(G.reshape(len(G), nt, 3), (1, 0, 2)) @ M, (1, 0, 2)).reshape(len(G), 3 * nt)
-    Hk -= GM @ G.T
-    H[np.ix_(blk, blk)] += Hk
-    g[blk] += ga.ravel()
-    return H, g
+    at = ((track[obs] * 3)[None, :, None] + np.arange(3)[:, None, None]) * (6 * nk) \
+        + (6 * kpos[obs])[None, :, None] + np.arange(6)[None, None, :]               # (3, m, 6)
+    G = np.bincount(at.ravel(), weights=np.transpose(W[:, :, obs], (1, 2, 0)).ravel(),
+                    minlength=nt * 3 * 6 * nk).reshape(nt, 3, 6 * nk)
+    Hk -= G.reshape(3 * nt, 6 * nk).T @ (M @ G).reshape(3 * nt, 6 * nk)
+    blk = (ukeys[:, None] + np.arange(6)).ravel()            # the rows/columns the keys occupy
+    return Hk, gk, blk, behind, degenerate

@@ -34,6 +34,8 @@ def main(argv=None):
     ap.add_argument("--lag", type=int, default=None, help="lag in keyframes (default: the estimators' lag_s)")
     ap.add_argument("--methods", default="smoother:std,smoother:fej,smoother:fejt,smoother:oc,smoother:invariant,gtsam:batch,gtsam:isam2")
     ap.add_argument("--profile", default=None, help="method to profile")
+    ap.add_argument("--profile-sort", default="tottime", help="cProfile sort key (tottime, cumtime)")
+    ap.add_argument("--profile-lines", type=int, default=15, help="lines of the profile to print")
     ap.add_argument("--data", choices=("circle", "euroc"), default="circle",
                     help="the simulated circle (seed 1), or the built-in 30 s of EuRoC V1_01_easy from its "
                          "static initialization at 5 s, where gtsam:isam2 runs (it stops on the circle)")
@@ -77,7 +79,7 @@ def main(argv=None):
               f"marginalize {tm['marginalize']['mean_ms']:.2f})", flush=True)
         if prof:
             s = io.StringIO()
-            pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(15)
+            pstats.Stats(prof, stream=s).sort_stats(args.profile_sort).print_stats(args.profile_lines)
             print(s.getvalue())
     for base in ("gtsam:batch", "gtsam:isam2"):
         if base in per_kf:

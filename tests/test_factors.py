@@ -156,7 +156,8 @@ def test_smart_fej_system_equals_gtsam_smart_factors_at_one_point(window):
     i = lay.idx(gkeys)
     H[np.ix_(i, i)] += Hs
     g[i] += gs
-    H2, g2 = smart_fej_system(sm.tracks.measurement_rows(smart), sm.values, sm.values, sm.tracks.camera, lay)
+    H2, g2, _ = smart_fej_system(sm.tracks.measurement_rows(smart), sm.values, sm.values, sm.tracks.camera, lay,
+                                 sm.tracks.triangulation)
     assert np.linalg.norm(H2 - H) / np.linalg.norm(H) < 1e-9
     assert np.linalg.norm(g2 - g) / np.linalg.norm(g) < 1e-9
 
@@ -172,7 +173,7 @@ def test_smart_fej_system_keeps_the_nullspace_away_from_the_lin_point(window):
     for k in sm.window:                        # the current estimate moves 1 cm / 0.3 deg away
         cur.update(X(k), cur.atPose3(X(k)).retract(np.r_[rng.normal(size=3) * 0.005, rng.normal(size=3) * 0.01]))
     rows = sm.tracks.measurement_rows(sm.tracks.factors())
-    H, g = smart_fej_system(rows, sm.values, cur, sm.tracks.camera, lay)
+    H, g, _ = smart_fej_system(rows, sm.values, cur, sm.tracks.camera, lay, sm.tracks.triangulation)
     N = nullspace_gtsam(sm.values, keys)
     lam = np.linalg.eigvalsh(H)[-1]
     for n in N.T:
@@ -181,7 +182,7 @@ def test_smart_fej_system_keeps_the_nullspace_away_from_the_lin_point(window):
         assert np.linalg.norm(H @ n) < 1e-12 * np.linalg.norm(np.abs(H) @ np.abs(n))
         assert abs(n @ H @ n) / (n @ n * lam) < 1e-12
         assert abs(n @ g) / (np.linalg.norm(n) * np.linalg.norm(g)) < 1e-9
-    Hc, _ = smart_fej_system(rows, cur, cur, sm.tracks.camera, lay)
+    Hc, _, _ = smart_fej_system(rows, cur, cur, sm.tracks.camera, lay, sm.tracks.triangulation)
     # Jacobians at the current poses leak along yaw (measured 1.1e-5)
     assert np.abs(N[:, 3] @ Hc @ N[:, 3]) / (N[:, 3] @ N[:, 3] * lam) > 1e-8
 
@@ -220,22 +221,26 @@ def test_smart_fej_system_is_the_schur_complement_at_lin_poses_and_the_current_p
         r[2 * a:2 * a + 2] = (project(cur.atPose3(key), P) - uv[a]) / sigma
     Q = np.eye(len(r)) - E @ np.linalg.solve(E.T @ E, E.T)
     H_ref, g_ref = F.T @ Q @ F, F.T @ Q @ r
-    H, g = smart_fej_system([(factor, keys, uv)], lin, cur, sm.tracks.camera, Layout(keys))
+    H, g, _ = smart_fej_system([(factor, keys, uv)], lin, cur, sm.tracks.camera, Layout(keys), sm.tracks.triangulation)
     assert np.linalg.norm(H - H_ref) / np.linalg.norm(H_ref) < 1e-5
     assert np.linalg.norm(g - g_ref) / np.linalg.norm(g_ref) < 1e-5
 
 
 def test_smart_fej_system_drops_a_non_finite_track_and_keeps_the_others(window):
     from factors.smart_fej import smart_fej_system
+    from factors.triangulation import DEGENERATE
     from vins_graph.smoother.window import Layout
     sm = window
     lay = Layout(sm.window_keys())
     rows = sm.tracks.measurement_rows(sm.tracks.factors())
-    H_ref, g_ref = smart_fej_system(rows[1:], sm.values, sm.values, sm.tracks.camera, lay)
+    H_ref, g_ref, _ = smart_fej_system(rows[1:], sm.values, sm.values, sm.tracks.camera, lay, sm.tracks.triangulation)
     factor, keys, uv = rows[0]
     bad = uv.copy()
     bad[0] = np.inf                                   # e.g. a corrupted measurement
-    H, g = smart_fej_system([(factor, keys, bad)] + rows[1:], sm.values, sm.values, sm.tracks.camera, lay)
+    H, g, st = smart_fej_system([(factor, keys, bad)] + rows[1:], sm.values, sm.values, sm.tracks.camera, lay,
+                             sm.tracks.triangulation)
     assert np.all(np.isfinite(H)) and np.all(np.isfinite(g))
+    assert st[0] == DEGENERATE and np.all(st[1:] == smart_fej_system(rows[1:], sm.values, sm.values, sm.tracks.camera,
+                                                                     lay, sm.tracks.triangulation)[2])
     assert np.linalg.norm(H - H_ref) <= 1e-12 * np.linalg.norm(H_ref)
     assert np.linalg.norm(g - g_ref) <= 1e-12 * np.linalg.norm(g_ref)

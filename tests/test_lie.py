@@ -32,6 +32,21 @@ def test_so3_hat_batch_is_hat_of_every_row():
     assert np.allclose(np.einsum("...ij,...j->...i", W, w[::-1]), np.cross(w, w[::-1]))
 
 
+def test_so3_log_batch_matches_log_from_zero_to_pi():
+    axes = RNG.normal(size=(9, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    # tiny, small, large, and within and just outside the band near pi that goes to log()
+    angles = np.array([0.0, 1e-12, 1e-7, 1e-3, 0.5, 2.0, 3.0, np.pi - 2e-3, np.pi - 1e-5])
+    w = axes * angles[:, None]
+    R = np.array([SO3.exp(x) for x in w])
+    out = SO3.log_batch(R)
+    ref = np.array([SO3.log(r) for r in R])
+    assert np.allclose(out[:-1], w[:-1], rtol=0, atol=1e-12)
+    assert np.allclose(out, ref, rtol=0, atol=1e-9)
+    # gtsam's Logmap, an independent implementation
+    assert np.allclose(out, [gtsam.Rot3.Logmap(gtsam.Rot3(r)) for r in R], rtol=0, atol=1e-9)
+
+
 @pytest.mark.parametrize("w", ANGLES)
 def test_so3_jacobians_numerically(w):
     # exp(w + d) = exp(Jl d) exp(w) = exp(w) exp(Jr d)

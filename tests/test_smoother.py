@@ -363,3 +363,44 @@ def test_prior_jacobian_inverse(mode):
     m = make_mode(mode)
     _, J = m.local(keys, ref, cur)
     np.testing.assert_allclose(m.inverse(keys, J) @ J, np.eye(len(J)), atol=1e-10)
+
+
+@pytest.mark.parametrize("mode", ["std", "fej", "fejt", "oc", "invariant"])
+def test_reference_jacobian_and_congruence_equal_their_dense_definitions(mode):
+    """The shortcuts of a new prior (J where d = 0) and of J^T H J (block by block) against local() and numpy."""
+    from vins_graph.smoother.modes import make_mode
+    rng = np.random.default_rng(8)
+    keys = [X(3), V(3), B(3), X(4), X(5), V(5), B(5)]
+    ref, cur = gtsam.Values(), gtsam.Values()
+    for vals in (ref, cur):
+        for k in (3, 4, 5):
+            vals.insert(X(k), gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3)))
+        for k in (3, 5):
+            vals.insert(V(k), rng.normal(size=3))
+            vals.insert(B(k), gtsam.imuBias.ConstantBias(rng.normal(size=3), rng.normal(size=3)))
+    m = make_mode(mode)
+    np.testing.assert_allclose(m.reference_jacobian(keys, ref), m.local(keys, ref, ref)[1], rtol=0, atol=1e-12)
+    _, J = m.local(keys, ref, cur)
+    A = rng.normal(size=J.shape)
+    H = A @ A.T
+    np.testing.assert_allclose(m.congruence(keys, J, H), J.T @ H @ J, rtol=0, atol=1e-12 * np.abs(H).max())
+    Ji = m.inverse(keys, J)
+    np.testing.assert_allclose(m.congruence(keys, Ji, H), Ji.T @ H @ Ji, rtol=0, atol=1e-10 * np.abs(H).max())
+
+
+def test_layout_add_scatters_keys_in_any_order():
+    """A factor's keys in its own order (an IMU factor: X, V, X, V, B, B) land at their layout rows."""
+    from vins_graph.smoother.window import Layout
+    lay = Layout.of(keyframe_keys(0) + keyframe_keys(1))
+    assert Layout.of(keyframe_keys(0) + keyframe_keys(1)) is lay
+    rng = np.random.default_rng(9)
+    for keys in ([X(0), V(0), X(1), V(1), B(0), B(1)], lay.keys, [V(0), B(0)], [B(1)]):
+        i = lay.idx(keys)
+        Hs, gs = rng.normal(size=(len(i), len(i))), rng.normal(size=len(i))
+        H, g = np.zeros((lay.dim, lay.dim)), np.zeros(lay.dim)
+        lay.add(H, g, keys, Hs, gs)
+        ref_H, ref_g = np.zeros((lay.dim, lay.dim)), np.zeros(lay.dim)
+        ref_H[np.ix_(i, i)] += Hs
+        ref_g[i] += gs
+        np.testing.assert_array_equal(H, ref_H)
+        np.testing.assert_array_equal(g, ref_g)

@@ -63,6 +63,25 @@ class SO3:
         return Rotation.from_matrix(R).as_rotvec()
 
     @staticmethod
+    def log_batch(R):
+        """log of every matrix of an (n, 3, 3) stack: (n, 3).
+
+        theta = atan2(|w|, (tr R - 1) / 2) with ``w = vee(R - R^T) / 2 = sin(theta) axis``, accurate
+        down to theta = 0; within 1e-3 of pi, where w vanishes, the rows go to :meth:`log`.
+        """
+        R = np.asarray(R, dtype=float)
+        w = 0.5 * np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+        s = np.linalg.norm(w, axis=1)
+        c = 0.5 * (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0)
+        theta = np.arctan2(s, c)
+        scale = np.where(s > 1e-300, theta / np.where(s > 1e-300, s, 1.0), 1.0)   # theta / sin(theta) -> 1
+        out = w * scale[:, None]
+        near_pi = theta > np.pi - 1e-3
+        if near_pi.any():
+            out[near_pi] = Rotation.from_matrix(R[near_pi]).as_rotvec()
+        return out
+
+    @staticmethod
     def Jl(w):
         return _eye_plus(w, 1)   # I + B W + C W^2
 

@@ -99,6 +99,14 @@ class PriorMode:
         """J^-1 of :meth:`local`'s Jacobian."""
         return np.linalg.inv(J)
 
+    def reference_jacobian(self, keys, ref):
+        """:meth:`local`'s Jacobian at ``cur = ref`` (where d = 0): what a new prior is mapped with."""
+        return np.eye(sum(key_dim(k) for k in keys))
+
+    def congruence(self, keys, J, H):
+        """J^T H J for a Jacobian (or inverse Jacobian) of :meth:`local` on ``keys``."""
+        return J.T @ H @ J
+
     def first_estimate_shift(self, free, before, after):
         """World translation for every frozen pose after a step from ``before`` to ``after`` (None: none).
 
@@ -184,10 +192,28 @@ class OcMode(PriorMode):
     name = "oc"
     identity_jacobian = False
 
+    def __init__(self):
+        self._ref_cache = None          # (key, the Values it was read from (kept alive), N(x_ref))
+
     def local(self, keys, ref, cur):
         d, I = super().local(keys, ref, cur)
-        N_cur, N_ref = nullspace_gtsam(cur, keys), nullspace_gtsam(ref, keys)
+        ref_key = (id(ref), tuple(keys))          # a prior keeps its reference while the window iterates
+        if self._ref_cache is None or self._ref_cache[0] != ref_key:
+            self._ref_cache = (ref_key, ref, nullspace_gtsam(ref, keys))
+        N_cur, N_ref = nullspace_gtsam(cur, keys), self._ref_cache[2]
         return d, I - (N_cur - N_ref) @ np.linalg.pinv(N_cur)
+
+    def reference_jacobian(self, keys, ref):
+        return np.eye(sum(key_dim(k) for k in keys))      # N(x) = N(x_ref): J = I
+
+
+def _frame_arrays(values, xs, vs, has_v):
+    """(R (n, 3, 3), p (n, 3), v (n, 3)) of the poses xs and velocities vs (zeros where has_v is False)."""
+    T = [values.atPose3(x) for x in xs]
+    R = np.array([t.rotation().matrix() for t in T])
+    p = np.array([t.translation() for t in T])
+    v = np.array([values.atVector(vk) if h else np.zeros(3) for vk, h in zip(vs, has_v)])
+    return R, p, v
 
 
 class InvariantMode(PriorMode):
@@ -201,6 +227,7 @@ class InvariantMode(PriorMode):
 
     def __init__(self):
         self._layouts = {}
+        self._ref_cache = None          # (key, the Values it was read from (kept alive), arrays)
 
     def _layout(self, keys):
         """Index arrays of a prior's key list (cached: a prior keeps its keys)."""
@@ -229,50 +256,91 @@ class InvariantMode(PriorMode):
 
     def local(self, keys, ref, cur):
         dim, frames, xo, vo, bkeys, bo, mo = self._layout(keys)
-        d, J = np.zeros(dim), np.zeros((dim, dim))
+        d = np.zeros(dim)
+        R = p = v = None
         if frames:
             xs = [gtsam.symbol("x", k) for k in frames]
             vs = [gtsam.symbol("v", k) for k in frames]
-            T = [cur.atPose3(x) for x in xs]
-            T0 = [ref.atPose3(x) for x in xs]
-            R = np.array([t.rotation().matrix() for t in T])
-            p = np.array([t.translation() for t in T])
-            R0 = np.array([t.rotation().matrix() for t in T0])
-            p0 = np.array([t.translation() for t in T0])
             has_v = vo >= 0
-            v = np.array([cur.atVector(vk) if h else np.zeros(3) for vk, h in zip(vs, has_v)])
-            v0 = np.array([ref.atVector(vk) if h else np.zeros(3) for vk, h in zip(vs, has_v)])
+            R, p, v = _frame_arrays(cur, xs, vs, has_v)
+            # a prior keeps its reference while the window iterates: read it once
+            ref_key = (id(ref), tuple(keys))
+            if self._ref_cache is None or self._ref_cache[0] != ref_key:
+                self._ref_cache = (ref_key, ref, _frame_arrays(ref, xs, vs, has_v))
+            R0, p0, v0 = self._ref_cache[2]
             R_E = R @ np.transpose(R0, (0, 2, 1))
-            phi = Rotation.from_matrix(R_E).as_rotvec()
+            phi = SO3.log_batch(R_E)
             Ji = SO3.Jl_inv_batch(phi)
             xi_p = np.einsum("nij,nj->ni", Ji, p - np.einsum("nij,nj->ni", R_E, p0))
             xi_v = np.einsum("nij,nj->ni", Ji, v - np.einsum("nij,nj->ni", R_E, v0))
             r3 = np.arange(3)
             d[xo[:, None] + r3] = phi
             d[xo[:, None] + 3 + r3] = xi_p
+            w = np.flatnonzero(has_v)
+            d[vo[w][:, None] + r3] = xi_v[w]
+            for i in np.flatnonzero(mo >= 0):
+                # the field shares the keyframe's group (SE_3(3)): M = Exp(xi_th) M0 + Jl xi_M
+                Mk = cur.atVector(gtsam.symbol("m", frames[i]))
+                M0 = ref.atVector(gtsam.symbol("m", frames[i]))
+                d[mo[i]:mo[i] + 3] = Ji[i] @ (Mk - R_E[i] @ M0)
+        for key, off in zip(bkeys, bo):
+            d[off:off + 6] = gtsam_local(key, ref, cur)
+        return d, self._jacobian(keys, cur, R, p, v)
+
+    def reference_jacobian(self, keys, ref):
+        _, frames, _, vo, _, _, _ = self._layout(keys)
+        R = p = v = None
+        if frames:
+            R, p, v = _frame_arrays(ref, [gtsam.symbol("x", k) for k in frames],
+                                    [gtsam.symbol("v", k) for k in frames], vo >= 0)
+        return self._jacobian(keys, ref, R, p, v)
+
+    def _jacobian(self, keys, cur, R, p, v):
+        """M(X) at the keyframes' current (R, p, v): block diagonal, the identity on the biases."""
+        dim, frames, xo, vo, _, bo, mo = self._layout(keys)
+        J = np.zeros((dim, dim))
+        if frames:
+            r3 = np.arange(3)
             # M(X): rows (xi_theta, xi_p) on (omega, rho); rows xi_v on (omega, dv)
             rows, cols = xo[:, None, None] + r3[:, None], xo[:, None, None] + r3[None, :]
             J[rows, cols] = R
             J[rows + 3, cols] = SO3.hat_batch(p) @ R
             J[rows + 3, cols + 3] = R
+            has_v = vo >= 0
             if has_v.any():
                 w = np.flatnonzero(has_v)
                 vr = vo[w][:, None, None] + r3[:, None]
-                d[vo[w][:, None] + r3] = xi_v[w]
                 J[vr, xo[w][:, None, None] + r3[None, :]] = SO3.hat_batch(v[w]) @ R[w]
                 J[vr, vo[w][:, None, None] + r3[None, :]] = np.eye(3)
             for i in np.flatnonzero(mo >= 0):
-                # the field shares the keyframe's group (SE_3(3)): M = Exp(xi_th) M0 + Jl xi_M
                 Mk = cur.atVector(gtsam.symbol("m", frames[i]))
-                M0 = ref.atVector(gtsam.symbol("m", frames[i]))
                 o = mo[i]
-                d[o:o + 3] = Ji[i] @ (Mk - R_E[i] @ M0)
                 J[o:o + 3, xo[i]:xo[i] + 3] = SO3.hat(Mk) @ R[i]
                 J[o:o + 3, o:o + 3] = np.eye(3)
-        for key, off in zip(bkeys, bo):
-            d[off:off + 6] = gtsam_local(key, ref, cur)
+        for off in bo:
             J[off:off + 6, off:off + 6] = np.eye(6)
-        return d, J
+        return J
+
+    def congruence(self, keys, J, H):
+        """J^T H J block by block (J is block diagonal: two dense 200 x 200 products cost 0.7 ms)."""
+        blocks = self._blocks(keys)
+        if blocks is None:
+            return J.T @ H @ J
+        Y = H.copy()
+        for sl in blocks:
+            Y[:, sl] = H[:, sl] @ J[sl, sl]
+        Z = Y.copy()
+        for sl in blocks:
+            Z[sl, :] = J[sl, sl].T @ Y[sl, :]
+        return Z
+
+    def _blocks(self, keys):
+        """Slices of J's non-identity diagonal blocks (X, or X then V, per keyframe); None if J is not
+        block diagonal in the key order (a field M, or V apart from its X)."""
+        dim, frames, xo, vo, _, _, mo = self._layout(keys)
+        if (mo >= 0).any() or np.any((vo >= 0) & (vo != xo + 6)):
+            return None
+        return [slice(int(o), int(o) + (9 if v >= 0 else 6)) for o, v in zip(xo, vo)]
 
     def inverse(self, keys, J):
         """Block by block: one (X, V) block per keyframe, the identity on the biases."""

@@ -19,6 +19,8 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
+from factors.triangulation import TriangulationParams
+
 from ..errors import ConfigError, DatasetError
 from ..zupt import ZuptOptions
 
@@ -263,6 +265,9 @@ class TrackBook:
         R = np.asarray(calib.T_IC, dtype=float)
         self.camera = ((calib.fx, calib.fy, 0.0, calib.cx, calib.cy), R[:3, :3], R[:3, 3],
                        float(calib.pixel_noise_px))
+        # the smart factors' triangulation settings, for factors.triangulation (which does all tracks at once)
+        self.triangulation = TriangulationParams(float(opts.rank_tolerance), bool(opts.refine_points),
+                                                 float(opts.landmark_distance), float(opts.outlier_px))
 
     def _make_factor(self, track):
         f = gtsam.SmartProjectionPoseFactorCal3_S2(self.noise, self.K, self.body_P_sensor, self.params)

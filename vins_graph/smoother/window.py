@@ -48,6 +48,7 @@ from gtsam.symbol_shorthand import B, M, V, X
 from factors.fej import fej_jacobian
 from factors.invariant_prior import pose_tangent_to_world
 from factors.smart_fej import smart_fej_system
+from factors.triangulation import BEHIND_CAMERA, DEGENERATE, FAR_POINT, OUTLIER, VALID
 from factors.zero_velocity import body_velocity_factor, zero_motion_factor
 from factors.invariant_prior import world_error_to_gtsam
 from vins_graph import zupt
@@ -92,7 +93,9 @@ def copy_key(dst, src, key):
 
 
 class Layout:
-    """Dense index of an ordered key list."""
+    """Dense index of an ordered key list (:meth:`of` shares one per list: a window keeps its keys)."""
+
+    _cache: dict = {}
 
     def __init__(self, keys):
         self.keys = list(keys)
@@ -102,9 +105,51 @@ class Layout:
             self.ranges[k] = np.arange(o, o + key_dim(k))
             o += key_dim(k)
         self.dim = o
+        self._idx = {}
+
+    @classmethod
+    def of(cls, keys):
+        key_t = tuple(keys)
+        lay = cls._cache.get(key_t)
+        if lay is None:
+            if len(cls._cache) > 256:
+                cls._cache.clear()
+            lay = cls._cache[key_t] = cls(key_t)
+        return lay
 
     def idx(self, keys):
-        return np.concatenate([self.ranges[k] for k in keys])
+        return self._index(keys)[0]
+
+    def _index(self, keys):
+        """(indices, slice or None): the slice where the indices are one increasing run."""
+        key_t = tuple(keys)
+        out = self._idx.get(key_t)
+        if out is None:
+            i = np.concatenate([self.ranges[k] for k in key_t])
+            run = len(i) and np.array_equal(i, np.arange(i[0], i[0] + len(i)))
+            out = self._idx[key_t] = (i, slice(int(i[0]), int(i[0]) + len(i)) if run else None)
+        return out
+
+    def add(self, H, g, keys, Hs, gs):
+        """H[keys, keys] += Hs and g[keys] += gs (a slice, not a gather, where the keys are one run)."""
+        i, run = self._index(keys)
+        if run is not None:
+            H[run, run] += Hs
+            g[run] += gs
+        else:
+            H[np.ix_(i, i)] += Hs
+            g[i] += gs
+
+
+def _status_code(result):
+    """A gtsam TriangulationResult as a :mod:`factors.triangulation` status code."""
+    if result.valid():
+        return VALID
+    if result.behindCamera():
+        return BEHIND_CAMERA
+    if result.outlier():
+        return OUTLIER
+    return FAR_POINT if result.farPoint() else DEGENERATE
 
 
 def _jacobi(A):
@@ -151,6 +196,7 @@ class FixedLagSmoother:
         self.last_H = None
         self._graph, self._graph_ident = None, None
         self._cov_factor = None
+        self._smart_status: dict = {}     # id(smart factor) -> triangulation status of this keyframe's linearization
         self.warnings: list[str] = []
         self.mag_factors: dict[int, list] = {}     # k -> magnetic factors whose oldest keyframe is k
         self.mag_fit = self._magnetometer(dataset) if self.opts.magnetometer else None
@@ -230,41 +276,42 @@ class FixedLagSmoother:
     # ------------------------------------------------------------ linear system
     def linearize(self, factors, keys, with_prior=True):
         """Dense (H, g) over ``keys`` (cost 1/2 d^T H d + g^T d, d in GTSAM's tangent at the estimate)."""
-        lay = Layout(keys)
+        lay = Layout.of(keys)
         H, g = np.zeros((lay.dim, lay.dim)), np.zeros(lay.dim)
         cur, lin = self._points()
         frozen = lin is not cur
         smart = [f for f in factors if isinstance(f, gtsam.SmartProjectionPoseFactorCal3_S2)]
         other = [f for f in factors if not isinstance(f, gtsam.SmartProjectionPoseFactorCal3_S2)]
         if frozen:
-            # FEJ: Jacobians at x_lin, residuals at the estimate (factors.fej, factors.smart_fej)
+            # FEJ: Jacobians at x_lin, residuals at the estimate (factors.fej, factors.smart_fej: every
+            # track triangulated at once at the estimate, then its point eliminated)
+            if smart:
+                H, g, status = smart_fej_system(self.tracks.measurement_rows(smart), lin, cur, self.tracks.camera,
+                                                lay, self.tracks.triangulation)
+                self._smart_status.update(zip(map(id, smart), status.tolist()))
             for f in other:
                 A, b = fej_jacobian(f, lin, cur)
-                i = lay.idx(list(f.keys()))
-                H[np.ix_(i, i)] += A.T @ A
-                g[i] -= A.T @ b
-            if smart:
-                Hs, gs = smart_fej_system(self.tracks.measurement_rows(smart), lin, cur, self.tracks.camera, lay)
-                H += Hs
-                g += gs
+                lay.add(H, g, list(f.keys()), A.T @ A, -(A.T @ b))
         else:
+            # gtsam's C++ linearization, one smart factor at a time; on the small windows of real data
+            # it is faster than the vectorized system above (on the 60 s circle they are even)
             Hs, gs, gkeys = self._hessian(other + smart, cur, lay)
-            if gkeys:
-                i = lay.idx(gkeys)
-                H[np.ix_(i, i)] += Hs
-                g[i] += gs
+            if len(gkeys) == len(lay.keys):
+                H, g = Hs, gs                 # every key, in the layout's order: gtsam's arrays themselves
+            elif gkeys:
+                lay.add(H, g, gkeys, Hs, gs)
+            for f in smart:
+                self._smart_status[id(f)] = _status_code(f.point())   # the triangulation just made
         if with_prior and self.prior is not None:
             Hp, gp = self.prior_system(cur)
-            i = lay.idx(self.prior.keys)
-            H[np.ix_(i, i)] += Hp
-            g[i] += gp
+            lay.add(H, g, self.prior.keys, Hp, gp)
         return H, g
 
     def prior_system(self, at):
         d, J = self.mode.local(self.prior.keys, self.prior.ref, at)
         if self.mode.identity_jacobian:
             return self.prior.H, self.prior.g + self.prior.H @ d
-        return J.T @ self.prior.H @ J, J.T @ (self.prior.g + self.prior.H @ d)
+        return self.mode.congruence(self.prior.keys, J, self.prior.H), J.T @ (self.prior.g + self.prior.H @ d)
 
     def prior_cost(self, at):
         d, _ = self.mode.local(self.prior.keys, self.prior.ref, at)
@@ -320,16 +367,21 @@ class FixedLagSmoother:
     def _solve(self, H, g, lam):
         # Jacobi scaling first: the window mixes gyro-bias information (~1e10) with the weak yaw
         # direction (~1), and Cholesky's rounding should be relative to each variable's own scale
-        A = H + lam * np.diag(np.diag(H))
+        A = H + lam * np.diag(np.diag(H)) if lam else H
         s = _jacobi(A)
-        As = s[:, None] * A * s[None, :]
+        As = A * s[:, None]
+        As *= s[None, :]
         try:
-            fac = scipy.linalg.cho_factor(As)
+            if not np.isfinite(As).all():
+                raise ValueError("array must not contain infs or NaNs")   # as scipy's check_finite would
+            fac = scipy.linalg.cho_factor(As, overwrite_a=True, check_finite=False)
             if lam == 0.0:
                 self._cov_factor = (H, fac, s)       # the output covariance reuses this factorization
-            return s * scipy.linalg.cho_solve(fac, -s * g)
+            return s * scipy.linalg.cho_solve(fac, -s * g, check_finite=False)
         except np.linalg.LinAlgError:
             self.counters["solver_failures"] += 1
+            As = A * s[:, None]                       # the factorization overwrote it
+            As *= s[None, :]
             return s * np.linalg.lstsq(As, -s * g, rcond=None)[0]
 
     def _apply(self, values, keys, step):
@@ -357,10 +409,11 @@ class FixedLagSmoother:
 
     def optimize(self):
         keys = self.window_keys()
+        self._smart_status.clear()
         if self.truth is not None:
             H, g = self.linearize(self.window_factors(), keys)
             step = self._solve(H, g, 0.0)
-            lay = Layout(keys)
+            lay = Layout.of(keys)
             self.delta = {key: step[lay.idx([key])] for key in keys}
             self.last_H, self.last_keys = H, keys
             self.counters["iterations"] += 1
@@ -442,9 +495,7 @@ class FixedLagSmoother:
         H, g = self.linearize([f for f in self.window_factors() if id(f) not in gone], keys, with_prior=False)
         order = self._marginal_order(k, absorbed)
         Hm, gm = self.linearize(absorbed, order, with_prior=True)
-        i = Layout(keys).idx(order)
-        H[np.ix_(i, i)] += Hm
-        g[i] += gm
+        Layout.of(keys).add(H, g, order, Hm, gm)
         self._pending = (k, order, Hm, gm, gtsam.Values(self.values))
         return H, g
 
@@ -492,7 +543,7 @@ class FixedLagSmoother:
         absorbed += self.motion_factors.pop(k, [])
         absorbed += self.mag_factors.pop(k, [])
         absorbed += self.tracks.absorb(k)
-        lay = Layout(order)
+        lay = Layout.of(order)
         rest = [key for key in order if key not in mkeys]
         m, r = lay.idx(mkeys), lay.idx(rest)
         Hmm, Hmr = H[np.ix_(m, m)], H[np.ix_(m, r)]
@@ -512,23 +563,25 @@ class FixedLagSmoother:
         self._record_smoothed(k)
         cur, _ = self._points()
         if at is not None:
-            cur = ref_src = at                      # the prior is exact at the point it was linearized at
+            ref = at                    # the last step's own point (a snapshot): the prior is exact there
         elif self.mode.freeze_linearization and self.truth is None:
             for key in rest:
                 if not self.lin.exists(key):
                     copy_key(self.lin, self.values, key)
-            _, ref_src = self._points()
+            _, lin = self._points()
+            ref = gtsam.Values(lin)
         else:
-            ref_src = cur
-        ref = gtsam.Values()
-        for key in rest:
-            copy_key(ref, ref_src, key)
-        d, J = self.mode.local(rest, ref, cur)
+            ref = gtsam.Values(cur)     # a snapshot: the estimate changes in place (extra keys are unused)
+        if ref is at or not self.mode.freeze_linearization or self.truth is not None:
+            # the reference is the point of this linearization: d = 0
+            d, J = np.zeros(Layout.of(rest).dim), self.mode.reference_jacobian(rest, ref)
+        else:
+            d, J = self.mode.local(rest, ref, cur)
         if self.mode.identity_jacobian:
             Hp, gp = Hn, gn - Hn @ d
         else:
             Ji = self.mode.inverse(rest, J)
-            Hp = Ji.T @ Hn @ Ji
+            Hp = self.mode.congruence(rest, Ji, Hn)
             gp = Ji.T @ gn - Hp @ d
         self.prior = Prior(rest, 0.5 * (Hp + Hp.T), gp, ref)
         if self.history is None:
@@ -572,7 +625,7 @@ class FixedLagSmoother:
 
     def joint_marginal(self, keys):
         """Joint marginal covariance of ``keys`` (in their order), from the last linearization."""
-        lay = Layout(self.last_keys)       # the window of the last linearization
+        lay = Layout.of(self.last_keys)    # the window of the last linearization
         i = lay.idx(keys)
         if self._cov_factor is None or self._cov_factor[0] is not self.last_H:
             H = self.last_H
@@ -658,7 +711,7 @@ class FixedLagSmoother:
             if not np.all(np.isfinite(P)):
                 # a window without information along the unobservable directions (the nullspace test):
                 # H annihilates them, so the pseudo-inverse's marginal serves
-                P = np.linalg.pinv(self.last_H)[np.ix_(*[Layout(self.last_keys).idx(keyframe_keys(kp))] * 2)]
+                P = np.linalg.pinv(self.last_H)[np.ix_(*[Layout.of(self.last_keys).idx(keyframe_keys(kp))] * 2)]
             moving = not self.detector.imu_static(r, H, P, zupt.noise_variances(calib, dt, self.detector.opts))
         if moving:
             self._static_ref = now
@@ -726,10 +779,10 @@ class FixedLagSmoother:
         # degenerate ones (no parallax yet, or at rest) are neither
         bad = tested = 0
         for f in self.tracks.factors():
-            r = f.point()                 # the triangulation of the last linearization
-            failed = r.outlier() or r.behindCamera()
+            code = self._smart_status.get(id(f))    # the triangulation of the last linearization
+            failed = code in (OUTLIER, BEHIND_CAMERA)
             bad += failed
-            tested += failed or r.valid()
+            tested += failed or code == VALID
         health = self._health
         health.append((t, bad, tested))
         while health and health[0][0] < t - self.opts.lost_s:
