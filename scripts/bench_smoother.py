@@ -66,7 +66,7 @@ def main(argv=None):
         try:
             r = run_method(m, ds, cfg)
         except VinsGraphError as exc:
-            print(f"{m:20s} failed: {str(exc).splitlines()[0]} {' '.join(str(exc).split()[1:12])}", flush=True)
+            print(f"{m:20s} failed: {' '.join(str(exc).split())}", flush=True)
             continue
         finally:
             if prof:

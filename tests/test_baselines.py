@@ -61,8 +61,8 @@ def test_batch_baseline_10s_does_not_diverge(ten_seconds):
     assert r.info["counters"]["gtsam_exceptions"] == 0
 
 
-@pytest.mark.xfail(strict=True, reason="gtsam 4.3 Cholesky rejects the undamped iSAM2 window "
-                                       "(equilibrated condition number above 1/sqrt(eps))")
+@pytest.mark.xfail(strict=True, reason="gtsam 4.3's Cholesky pivot test (R_ii^2 >= 2^-24 A_ii) rejects the "
+                                       "undamped iSAM2 window: positions the IMU pins to ~30 um")
 def test_isam2_baseline_10s_does_not_diverge(ten_seconds):
     ds = ten_seconds
     init = resolve_initial(ds, RunConfig(init="draw"))

@@ -348,18 +348,26 @@ def test_invariant_local_matches_the_per_keyframe_definitions():
     assert o == len(d)
 
 
+def _random_values(rng, keys):
+    """Random poses, velocities and biases at ``keys``."""
+    vals = gtsam.Values()
+    for key in keys:
+        kind = chr(gtsam.Symbol(key).chr())
+        if kind == "x":
+            vals.insert(key, gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3)))
+        elif kind == "v":
+            vals.insert(key, rng.normal(size=3))
+        else:
+            vals.insert(key, gtsam.imuBias.ConstantBias(rng.normal(size=3), rng.normal(size=3)))
+    return vals
+
+
 @pytest.mark.parametrize("mode", ["invariant", "oc"])
 def test_prior_jacobian_inverse(mode):
     from vins_graph.smoother.modes import make_mode
     rng = np.random.default_rng(6)
     keys = [X(3), V(3), B(3), X(4), X(5), V(5)]
-    ref, cur = gtsam.Values(), gtsam.Values()
-    for vals in (ref, cur):
-        for k in (3, 4, 5):
-            vals.insert(X(k), gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3)))
-        for k in (3, 5):
-            vals.insert(V(k), rng.normal(size=3))
-        vals.insert(B(3), gtsam.imuBias.ConstantBias(rng.normal(size=3), rng.normal(size=3)))
+    ref, cur = _random_values(rng, keys), _random_values(rng, keys)
     m = make_mode(mode)
     _, J = m.local(keys, ref, cur)
     np.testing.assert_allclose(m.inverse(keys, J) @ J, np.eye(len(J)), atol=1e-10)
@@ -371,13 +379,7 @@ def test_reference_jacobian_and_congruence_equal_their_dense_definitions(mode):
     from vins_graph.smoother.modes import make_mode
     rng = np.random.default_rng(8)
     keys = [X(3), V(3), B(3), X(4), X(5), V(5), B(5)]
-    ref, cur = gtsam.Values(), gtsam.Values()
-    for vals in (ref, cur):
-        for k in (3, 4, 5):
-            vals.insert(X(k), gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3)))
-        for k in (3, 5):
-            vals.insert(V(k), rng.normal(size=3))
-            vals.insert(B(k), gtsam.imuBias.ConstantBias(rng.normal(size=3), rng.normal(size=3)))
+    ref, cur = _random_values(rng, keys), _random_values(rng, keys)
     m = make_mode(mode)
     np.testing.assert_allclose(m.reference_jacobian(keys, ref), m.local(keys, ref, ref)[1], rtol=0, atol=1e-12)
     _, J = m.local(keys, ref, cur)

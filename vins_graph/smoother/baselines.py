@@ -24,14 +24,20 @@ cannot see a factor change in place.  The key timestamps are the keyframe
 times and the lag in seconds, ``(lag - 0.5) * frame period``, keeps the same
 number of keyframes as ``smoother:*``.
 
-gtsam 4.3's Cholesky refuses a frontal block whose equilibrated condition
-number exceeds 1/sqrt(eps) (about 6.7e7).  A window of IMU factors accurate to
-tens of micrometres whose global translation and yaw are held only by the
-prior exceeds it (6e8 measured on the simulated circle), so an undamped
-Gauss-Newton solve throws "indeterminate linear system".  ``gtsam:batch`` keeps
-a fixed LM damping ``lm_lambda * I``, which bounds the condition number and
-leaves the optimum unchanged.  ``gtsam:isam2`` has no damping and still stops
-with that error on the simulated circle.
+gtsam 4.3's Cholesky tests every pivot of a frontal block against that
+variable's own diagonal, R_ii^2 >= 2^-24 A_ii (a scale-free test: rescaling the
+variables does not change it), and throws "indeterminate linear system" below.
+On the simulated circle the pivots that fail are the keyframe positions: an
+IMU factor over 0.1 s pins a position to its neighbour's within ~30 um
+(A_ii ~ 1.5e9), while the window knows a position in absolute terms only to a
+few centimetres (its weak directions: velocity and scale), so the last pivot
+is R_ii^2 / A_ii ~ (30 um / 4 cm)^2 ~ 4e-7 in the best (oldest-first) order
+and below the bound in gtsam's.  The bias random walk is not the cause (ten
+or a hundred times larger walks still fail), nor the gauge (a 1 mm / 1 mrad
+prior on it only delays the failure from 3.4 s to 4.7 s).  ``gtsam:batch``
+keeps a fixed LM damping ``lm_lambda * I``, which bounds those ratios and
+leaves the optimum unchanged; ``gtsam:isam2`` has no damping and stops on the
+simulated circle.
 """
 from __future__ import annotations
 
@@ -86,9 +92,9 @@ class GtsamFixedLag:
             lm = gtsam.LevenbergMarquardtParams()
             lm.setMaxIterations(opts.lm_iterations)
             # The batch smoother's own LM damps with lambda * I and lowers lambda down to 1e-10 after
-            # every accepted step; gtsam 4.3's Cholesky then rejects the window (equilibrated
-            # condition number above 1/sqrt(eps): millimetre IMU constraints against a gauge held
-            # only by the prior).  A fixed lambda keeps every damped solve well conditioned.
+            # every accepted step; gtsam 4.3's Cholesky then rejects the window (its pivot test,
+            # R_ii^2 >= 2^-24 A_ii, fails on positions the IMU pins to tens of micrometres: module
+            # notes).  A fixed lambda keeps every damped solve within it.
             lm.setlambdaInitial(float(opts.lm_lambda))
             lm.setlambdaFactor(1.0)
             lm.setlambdaUpperBound(float(opts.lm_lambda))
