@@ -104,7 +104,8 @@ def markdown(rows, t0, initial_t, duration, lag_text):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--methods", default=None, help="comma-separated methods (default: every registered one)")
+    p.add_argument("--methods", default=None, help="comma-separated methods (default: every registered one that runs without a "
+                        "magnetometer, which these data lack)")
     p.add_argument("--duration", type=float, default=None, help="use only the first S seconds")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="estimator option for every method")
     p.add_argument("--lag", type=int, default=0, metavar="N",
@@ -131,7 +132,7 @@ def main(argv=None):
     initial = static_initialization(ds, yaw_sigma_deg=args.yaw_sigma_deg,
                                     config=StaticConfig(start_before_end_s=args.start_before_end))
     t0 = float(ds.imu.t[0])
-    methods = split_method_list(args.methods) if args.methods else available_methods()
+    methods = split_method_list(args.methods) if args.methods else available_methods(ds)
     options = parse_options(args.set)
     rows = []
     for m in methods:

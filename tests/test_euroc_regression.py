@@ -90,3 +90,14 @@ def test_heading_check_runs_and_is_within_1_mm(tmp_path, capsys):
     dp = json.loads(out.read_text())["heading_check_max_dp_m"]
     assert dp is not None and dp < 1e-3, dp
     assert "heading invariance" in capsys.readouterr().out
+
+
+def test_the_table_leaves_out_the_methods_that_need_a_magnetometer():
+    from vins_graph.io.eqvio import load_builtin
+    from vins_graph.sim import SimConfig, simulate
+    euroc = load_builtin(duration=1.0)
+    here = available_methods(euroc)
+    assert "ekf:fej" in here and "smoother:invariant" in here and "offline:batch" in here
+    assert not [m for m in here if m.split(":")[0] in ("mi", "mvins")]
+    with_mag = simulate(SimConfig(trajectory="circle", duration=1.0, seed=3, mag_scene="earth"))
+    assert set(available_methods(with_mag)) == set(available_methods())

@@ -20,6 +20,8 @@ from .initial import InitialState, PriorConfig, initial_state
 FAMILY_MODULES = {"ekf": "vins_graph.ekf", "smoother": "vins_graph.smoother", "gtsam": "vins_graph.smoother",
                   "offline": "vins_graph.smoother.offline", "mi": "vins_graph.magnav",
                   "mvins": "vins_graph.ekf"}
+# families that run only on data with a magnetometer array (mag.csv)
+MAGNETOMETER_FAMILIES = ("mi", "mvins")
 _REGISTRY: dict = {}
 
 
@@ -67,9 +69,12 @@ def _load(family):
     return _REGISTRY.get(family)
 
 
-def available_methods():
+def available_methods(dataset=None):
+    """Every registered ``family:variant``; with ``dataset``, only those that can run on it."""
     out = []
     for family in dict.fromkeys(FAMILY_MODULES):
+        if dataset is not None and dataset.mag is None and family in MAGNETOMETER_FAMILIES:
+            continue
         entry = _load(family)
         if entry:
             out += [f"{family}:{v}" for v in entry[0]]
