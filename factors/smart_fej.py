@@ -31,7 +31,7 @@ import numpy as np
 
 from vins_graph.lie import SO3
 
-from .triangulation import BEHIND_CAMERA, DEGENERATE, VALID, triangulate
+from .triangulation import VALID, triangulate
 
 
 def _poses(values, keys, unique=None):
@@ -83,8 +83,8 @@ def smart_fej_system(tracks, lin, cur, calib, layout, triangulation, points=None
     ``triangulateSafe`` for all tracks at once), or ``points`` gives that result.
     ``lin`` may be ``cur`` (no frozen variable), and then (H, g) is what GTSAM's smart
     factors give there.  Degenerate, outlier or behind-camera tracks contribute nothing
-    (ZERO_ON_DEGENERACY), as in gtsam.  The statuses are
-    :data:`factors.triangulation.STATUS_NAMES` codes.
+    (ZERO_ON_DEGENERACY), as in gtsam, nor do tracks behind a camera at the frozen poses.
+    The statuses are the triangulation's :data:`factors.triangulation.STATUS_NAMES` codes.
     """
     K, R_BC, t_BC, sigma = calib
     H = np.zeros((layout.dim, layout.dim))
@@ -92,7 +92,6 @@ def smart_fej_system(tracks, lin, cur, calib, layout, triangulation, points=None
     if not tracks:
         return H, g, np.zeros(0, dtype=int)
     points, status = triangulate_tracks(tracks, cur, calib, triangulation) if points is None else points
-    status = status.copy()
     rows = np.flatnonzero(status == VALID)
     if not len(rows):
         return H, g, status
@@ -103,10 +102,10 @@ def smart_fej_system(tracks, lin, cur, calib, layout, triangulation, points=None
     R_c, t_c = _poses(cur, keys, (uniq, inv))
     R_l, t_l = (R_c, t_c) if lin is cur else _poses(lin, keys, (uniq, inv))
     offsets = np.array([layout.offset[int(k)] for k in uniq])[inv]
-    Hk, gk, blk, behind, degenerate = _schur(K, R_BC, t_BC, sigma, track, len(rows), offsets, R_l, t_l,
-                                            R_c, t_c, points[rows][track], z_meas, lin is cur)
-    status[rows[behind]] = BEHIND_CAMERA
-    status[rows[degenerate]] = DEGENERATE
+    # tracks behind a frozen pose or ill-conditioned there are left out of (H, g); their status stays
+    # the triangulation's, as gtsam's factors report it (the smoother's health check reads it)
+    Hk, gk, blk, _, _ = _schur(K, R_BC, t_BC, sigma, track, len(rows), offsets, R_l, t_l,
+                               R_c, t_c, points[rows][track], z_meas, lin is cur)
     if len(blk):
         H[np.ix_(blk, blk)] += Hk
         g[blk] += gk

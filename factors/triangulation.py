@@ -53,9 +53,9 @@ def _residuals(K, R, t, uv, P):
     contiguous length-n rows (numpy is slow on stacks of 3-vectors).
     """
     fx, fy, s, cx, cy = K
-    d = P - t
-    x, y, z = (R[i, 0] * d[0] + R[i, 1] * d[1] + R[i, 2] * d[2] for i in range(3))
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):   # a corrupted pose: NaN, not warnings
+        d = P - t
+        x, y, z = (R[i, 0] * d[0] + R[i, 1] * d[1] + R[i, 2] * d[2] for i in range(3))
         iz = 1.0 / z
         a = fx * x + s * y
         r = np.stack([a * iz + cx - uv[0], fy * y * iz + cy - uv[1]])
@@ -133,33 +133,51 @@ def triangulate(track, nt, R_WC, t_WC, uv, K, params: TriangulationParams):
     behind = _sum((z <= 0).astype(float), st) > 0
     far = np.zeros(nt, bool)
     if params.landmark_distance > 0:
-        dist = np.sqrt(((Pt[:, track] - t) ** 2).sum(axis=0))
+        with np.errstate(invalid="ignore", over="ignore"):
+            dist = np.sqrt(((Pt[:, track] - t) ** 2).sum(axis=0))
         far = _sum((dist > params.landmark_distance).astype(float), st) > 0
     outlier = np.zeros(nt, bool)
     if params.outlier_px > 0:
         outlier = np.maximum.reduceat(np.sqrt((r * r).sum(axis=0)), st) > params.outlier_px
     for bad, code in ((behind, BEHIND_CAMERA), (far, FAR_POINT), (outlier, OUTLIER)):
         status[ok & bad & (status == VALID)] = code
-    return np.ascontiguousarray(Pt.T), status
+    points = np.ascontiguousarray(Pt.T)
+    points[status != VALID] = np.nan          # no point where the triangulation failed
+    return points, status
+
+
+_PIVOT_RATIO = 2.0 ** -24       # gtsam 4.3's Cholesky: every pivot R_ii^2 >= 2^-24 A_ii
 
 
 def _solve(A, b):
-    """x (3, m) with A x = b for each of m 3 x 3 systems; NaN where a system cannot be solved.
+    """x (3, m) with A x = b for each of m 3 x 3 systems; NaN where GTSAM's Cholesky would refuse it.
 
-    GTSAM's Levenberg-Marquardt takes a failed solve (a point near a camera's
-    plane makes JtJ ~1e19 and singular in double) as a rejected step: its
-    lambda rises, as for a step that does not lower the error.
+    GTSAM's Levenberg-Marquardt factors JtJ + lambda I by Cholesky and throws
+    when a pivot falls below 2^-24 of its diagonal entry (a short-baseline
+    two-view track at lambda = 1 does); it takes that as a rejected step and
+    raises lambda.  The same test here, on all the systems at once.
     """
-    try:
-        return np.linalg.solve(A, b[:, :, None])[:, :, 0].T
-    except np.linalg.LinAlgError:
-        x = np.full((3, len(A)), np.nan)
-        for i in range(len(A)):
-            try:
-                x[:, i] = np.linalg.solve(A[i], b[i])
-            except np.linalg.LinAlgError:
-                pass
-        return x
+    a00, a01, a02 = A[:, 0, 0], A[:, 0, 1], A[:, 0, 2]
+    a11, a12, a22 = A[:, 1, 1], A[:, 1, 2], A[:, 2, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        l00 = np.sqrt(a00)
+        l10, l20 = a01 / l00, a02 / l00
+        d1 = a11 - l10 * l10
+        l11 = np.sqrt(d1)
+        l21 = (a12 - l20 * l10) / l11
+        d2 = a22 - l20 * l20 - l21 * l21
+        l22 = np.sqrt(d2)
+        ok = (a00 > 0) & (d1 >= _PIVOT_RATIO * a11) & (d1 > 0) & (d2 >= _PIVOT_RATIO * a22) & (d2 > 0)
+        # L y = b, then L^T x = y
+        y0 = b[:, 0] / l00
+        y1 = (b[:, 1] - l10 * y0) / l11
+        y2 = (b[:, 2] - l20 * y0 - l21 * y1) / l22
+        x2 = y2 / l22
+        x1 = (y1 - l21 * x2) / l11
+        x0 = (y0 - l10 * x1 - l20 * x2) / l00
+    x = np.stack([x0, x1, x2])
+    x[:, ~(ok & np.isfinite(x).all(axis=0))] = np.nan
+    return x
 
 
 def _refine(track, R, t, u, K, P):

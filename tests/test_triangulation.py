@@ -125,3 +125,52 @@ def test_a_singular_refinement_system_is_a_rejected_step_not_an_error():
     x = _solve(A, b)
     assert np.allclose(x[:, 0], [1.0, 2.0, 3.0]) and np.allclose(x[:, 2], [1.0, 1.0, 1.0])
     assert np.isnan(x[:, 1]).all()
+
+
+def test_random_tracks_refine_like_gtsam():
+    """Tracks of 2-8 views, baselines 0.1 mm to 2 m, points 0.5-200 m, pixel noise 0.5-20 px.
+
+    Some damped systems fail GTSAM's pivot test R_ii^2 >= 2^-24 A_ii (a short
+    baseline against a near point): rejected steps there, so the refined
+    points agree only where the same test is applied.
+    """
+    rng = np.random.default_rng(0)
+    K = (450.0, 440.0, 0.0, 320.0, 240.0)
+    cal = gtsam.Cal3_S2(*K)
+    tracks = []
+    for _ in range(400):
+        P = rng.normal(size=3) * rng.choice([1, 5, 50]) + [0, 0, rng.choice([0.5, 3, 20, 200])]
+        base = rng.choice([1e-4, 1e-2, 0.3, 2.0])
+        views = []
+        for _ in range(rng.integers(2, 9)):
+            c = rng.normal(size=3) * base
+            R = gtsam.Rot3.Expmap(rng.normal(size=3) * rng.choice([0.01, 0.3, 2.0])).matrix()
+            pc = R.T @ (P - c)
+            views.append((R, c, np.array([K[0] * pc[0] / pc[2] + K[3], K[1] * pc[1] / pc[2] + K[4]])
+                          + rng.normal(size=2) * rng.choice([0.5, 3, 20])))
+        tracks.append(views)
+    track = np.repeat(np.arange(len(tracks)), [len(v) for v in tracks])
+    R_WC, t_WC, uv = (np.array([v[i] for views in tracks for v in views]) for i in range(3))
+    params = TriangulationParams(1.0, True, 0.0, 0.0)
+    P, status = triangulate(track, len(tracks), R_WC, t_WC, uv, K, params)
+    worst, valid = 0.0, 0
+    for i, views in enumerate(tracks):
+        cams, meas = gtsam.CameraSetCal3_S2(), gtsam.Point2Vector()
+        for R, c, z in views:
+            cams.append(gtsam.PinholeCameraCal3_S2(gtsam.Pose3(gtsam.Rot3(R), c), cal))
+            meas.append(z)
+        ref = gtsam.triangulateSafe(cams, meas, gtsam.TriangulationParameters(1.0, True, 0.0, 0.0))
+        assert status[i] == _gtsam_status(ref), i
+        if status[i] == VALID:
+            valid += 1
+            worst = max(worst, np.linalg.norm(P[i] - ref.get()) / np.linalg.norm(ref.get() - views[0][1]))
+    assert valid > 100
+    assert worst < 1e-6
+
+
+def test_failed_tracks_have_no_point():
+    rng = np.random.default_rng(2)
+    R_WC, t_WC, uv, K = _views(np.array([0.2, 0.1, 5.0]), 4, rng)
+    P, status = triangulate(np.array([0, 1, 1, 1]), 2, R_WC, t_WC, uv, K, TriangulationParams(1.0, True, 0.0, 0.0))
+    assert status[0] == DEGENERATE and np.isnan(P[0]).all()
+    assert status[1] == VALID and np.isfinite(P[1]).all()
