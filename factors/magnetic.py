@@ -31,6 +31,7 @@ factor as if held over the interval.
 import gtsam
 import numpy as np
 
+from .zero_velocity import body_vector_factor
 from vins_graph.io.mag import gradient_design
 from vins_graph.lie import SO3
 
@@ -38,17 +39,7 @@ from vins_graph.lie import SO3
 def mag_field_factor(pose_key, field_key, z_I, cov):
     """The fitted body field ``z_I`` (3,) with its 3x3 covariance."""
     noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, dtype=float))
-    z_I = np.asarray(z_I, dtype=float)
-
-    def error(this, values, jacobians):
-        R = values.atPose3(pose_key).rotation().matrix()
-        u = R.T @ values.atVector(field_key)
-        if jacobians is not None:
-            jacobians[0] = np.hstack([SO3.hat(u), np.zeros((3, 3))])
-            jacobians[1] = R.T
-        return u - z_I
-
-    return gtsam.CustomFactor(noise, [pose_key, field_key], error)
+    return body_vector_factor(noise, pose_key, field_key, z_I)
 
 
 def mag_gradient_residual(R0, p0, M0, R1, p1, M1, G0, G1, jacobians=False):

@@ -104,8 +104,8 @@ def smart_fej_system(tracks, lin, cur, calib, layout, triangulation, points=None
     offsets = np.array([layout.offset[int(k)] for k in uniq])[inv]
     # tracks behind a frozen pose or ill-conditioned there are left out of (H, g); their status stays
     # the triangulation's, as gtsam's factors report it (the smoother's health check reads it)
-    Hk, gk, blk, _, _ = _schur(K, R_BC, t_BC, sigma, track, len(rows), offsets, R_l, t_l,
-                               R_c, t_c, points[rows][track], z_meas, lin is cur)
+    Hk, gk, blk = _schur(K, R_BC, t_BC, sigma, track, len(rows), offsets, R_l, t_l,
+                         R_c, t_c, points[rows][track], z_meas, lin is cur)
     if len(blk):
         H[np.ix_(blk, blk)] += Hk
         g[blk] += gk
@@ -120,10 +120,10 @@ def _cm(x):
 def _schur(K, R_BC, t_BC, sigma, track, nt, offsets, R_l, t_l, R_c, t_c, P, z_meas, same):
     """The point-eliminated system of ``nt`` tracks (views consecutive per track) on their pose blocks.
 
-    Returns (Hk, gk, blk, behind, degenerate): Hk, gk over the rows ``blk`` of the layout, and the
-    tracks dropped as behind a camera (at either set of poses) or as degenerate (a non-finite
-    Jacobian or residual, or an ill-conditioned point block).  Component-major arrays throughout (numpy is slow on stacks of tiny matrices);
-    per-track and per-key sums are one ``reduceat`` each.
+    Returns (Hk, gk, blk): Hk, gk over the rows ``blk`` of the layout.  A track behind a camera (at
+    either set of poses), with a non-finite Jacobian or residual, or with an ill-conditioned point
+    block is left out.  Component-major arrays throughout (numpy is slow on stacks of tiny
+    matrices); per-track and per-key sums are one ``reduceat`` each.
     """
     fx, fy, sk, cx, cy = K
     n = len(track)
@@ -173,7 +173,6 @@ def _schur(K, R_BC, t_BC, sigma, track, nt, offsets, R_l, t_l, R_c, t_c, P, z_me
     A = np.moveaxis(tsum[:9].reshape(3, 3, nt), 2, 0)
     ev = np.linalg.eigvalsh(A)
     good = ~bad & (ev[:, 0] > 1e-12 * ev[:, 2])                  # condition number below 1e12
-    degenerate = ~behind & ~good
     M = np.zeros_like(A)
     M[good] = np.linalg.inv(A[good])
     use = good[track]
@@ -202,4 +201,4 @@ def _schur(K, R_BC, t_BC, sigma, track, nt, offsets, R_l, t_l, R_c, t_c, P, z_me
                     minlength=nt * 3 * 6 * nk).reshape(nt, 3, 6 * nk)
     Hk -= G.reshape(3 * nt, 6 * nk).T @ (M @ G).reshape(3 * nt, 6 * nk)
     blk = (ukeys[:, None] + np.arange(6)).ravel()            # the rows/columns the keys occupy
-    return Hk, gk, blk, behind, degenerate
+    return Hk, gk, blk

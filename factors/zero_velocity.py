@@ -21,18 +21,27 @@ import numpy as np
 from vins_graph.lie import SO3
 
 
-def body_velocity_factor(pose_key, vel_key, sigma):
-    noise = gtsam.noiseModel.Isotropic.Sigma(3, float(sigma))
+def body_vector_factor(noise, pose_key, vec_key, z_I=None):
+    """A world-frame vector seen in the body frame, ``r = R^T u_G - z_I`` (``z_I`` None: zero).
+
+    The derivation above, with ``v`` any world vector (the velocity here, the
+    magnetic field in :mod:`factors.magnetic`).
+    """
+    z_I = np.zeros(3) if z_I is None else np.asarray(z_I, dtype=float)
 
     def error(this, values, jacobians):
         R = values.atPose3(pose_key).rotation().matrix()
-        u = R.T @ values.atVector(vel_key)
+        u = R.T @ values.atVector(vec_key)
         if jacobians is not None:
             jacobians[0] = np.hstack([SO3.hat(u), np.zeros((3, 3))])
             jacobians[1] = R.T
-        return u
+        return u - z_I
 
-    return gtsam.CustomFactor(noise, [pose_key, vel_key], error)
+    return gtsam.CustomFactor(noise, [pose_key, vec_key], error)
+
+
+def body_velocity_factor(pose_key, vel_key, sigma):
+    return body_vector_factor(gtsam.noiseModel.Isotropic.Sigma(3, float(sigma)), pose_key, vel_key)
 
 
 def zero_motion_factor(key_a, key_b, sigma_rot, sigma_pos):

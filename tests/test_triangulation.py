@@ -45,7 +45,8 @@ def test_statuses_and_points_equal_gtsams_on_perturbed_windows(window):
             seen[status[i]] += 1
             if status[i] == VALID:
                 p = ref.get()
-                worst = max(worst, np.linalg.norm(P[i] - p) / np.linalg.norm(p - vals.atPose3(rows[i][1][0]).translation()))
+                depth = np.linalg.norm(p - vals.atPose3(rows[i][1][0]).translation())
+                worst = max(worst, np.linalg.norm(P[i] - p) / depth)
     # DLT through A^T A loses half the digits of GTSAM's SVD: measured 1e-8 relative to the depth at most
     assert worst < 1e-6
     assert seen[VALID] > 50 and seen[OUTLIER] > 10 and seen[BEHIND_CAMERA] > 0

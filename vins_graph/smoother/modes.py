@@ -103,6 +103,15 @@ class PriorMode:
         """:meth:`local`'s Jacobian at ``cur = ref`` (where d = 0): what a new prior is mapped with."""
         return np.eye(sum(key_dim(k) for k in keys))
 
+    _ref_cache = None        # (id(ref), keys), ref itself (kept alive: its id cannot be reused), value
+
+    def _per_reference(self, ref, keys, compute):
+        """``compute()`` once per reference and key list: a prior keeps both while the window iterates."""
+        key = (id(ref), tuple(keys))
+        if self._ref_cache is None or self._ref_cache[0] != key:
+            self._ref_cache = (key, ref, compute())
+        return self._ref_cache[2]
+
     def congruence(self, keys, J, H):
         """J^T H J for a Jacobian (or inverse Jacobian) of :meth:`local` on ``keys``."""
         return J.T @ H @ J
@@ -192,15 +201,9 @@ class OcMode(PriorMode):
     name = "oc"
     identity_jacobian = False
 
-    def __init__(self):
-        self._ref_cache = None          # (key, the Values it was read from (kept alive), N(x_ref))
-
     def local(self, keys, ref, cur):
         d, I = super().local(keys, ref, cur)
-        ref_key = (id(ref), tuple(keys))          # a prior keeps its reference while the window iterates
-        if self._ref_cache is None or self._ref_cache[0] != ref_key:
-            self._ref_cache = (ref_key, ref, nullspace_gtsam(ref, keys))
-        N_cur, N_ref = nullspace_gtsam(cur, keys), self._ref_cache[2]
+        N_cur, N_ref = nullspace_gtsam(cur, keys), self._per_reference(ref, keys, lambda: nullspace_gtsam(ref, keys))
         return d, I - (N_cur - N_ref) @ np.linalg.pinv(N_cur)
 
     def reference_jacobian(self, keys, ref):
@@ -227,7 +230,6 @@ class InvariantMode(PriorMode):
 
     def __init__(self):
         self._layouts = {}
-        self._ref_cache = None          # (key, the Values it was read from (kept alive), arrays)
 
     def _layout(self, keys):
         """Index arrays of a prior's key list (cached: a prior keeps its keys)."""
@@ -263,11 +265,7 @@ class InvariantMode(PriorMode):
             vs = [gtsam.symbol("v", k) for k in frames]
             has_v = vo >= 0
             R, p, v = _frame_arrays(cur, xs, vs, has_v)
-            # a prior keeps its reference while the window iterates: read it once
-            ref_key = (id(ref), tuple(keys))
-            if self._ref_cache is None or self._ref_cache[0] != ref_key:
-                self._ref_cache = (ref_key, ref, _frame_arrays(ref, xs, vs, has_v))
-            R0, p0, v0 = self._ref_cache[2]
+            R0, p0, v0 = self._ref_arrays(keys, ref)
             R_E = R @ np.transpose(R0, (0, 2, 1))
             phi = SO3.log_batch(R_E)
             Ji = SO3.Jl_inv_batch(phi)
@@ -287,12 +285,16 @@ class InvariantMode(PriorMode):
             d[off:off + 6] = gtsam_local(key, ref, cur)
         return d, self._jacobian(keys, cur, R, p, v)
 
-    def reference_jacobian(self, keys, ref):
+    def _ref_arrays(self, keys, ref):
+        """The reference keyframes' (R, p, v), read once per prior."""
         _, frames, _, vo, _, _, _ = self._layout(keys)
+        return self._per_reference(ref, keys, lambda: _frame_arrays(
+            ref, [gtsam.symbol("x", k) for k in frames], [gtsam.symbol("v", k) for k in frames], vo >= 0))
+
+    def reference_jacobian(self, keys, ref):
         R = p = v = None
-        if frames:
-            R, p, v = _frame_arrays(ref, [gtsam.symbol("x", k) for k in frames],
-                                    [gtsam.symbol("v", k) for k in frames], vo >= 0)
+        if self._layout(keys)[1]:
+            R, p, v = self._ref_arrays(keys, ref)      # also what local() will read of this prior
         return self._jacobian(keys, ref, R, p, v)
 
     def _jacobian(self, keys, cur, R, p, v):

@@ -562,21 +562,19 @@ class FixedLagSmoother:
         Hn = 0.5 * (Hn + Hn.T)
         self._record_smoothed(k)
         cur, _ = self._points()
-        if at is not None:
-            ref = at                    # the last step's own point (a snapshot): the prior is exact there
-        elif self.mode.freeze_linearization and self.truth is None:
+        if at is None and self.mode.freeze_linearization and self.truth is None:
+            # FEJ: the prior at the first estimates, the system at the estimate
             for key in rest:
                 if not self.lin.exists(key):
                     copy_key(self.lin, self.values, key)
             _, lin = self._points()
             ref = gtsam.Values(lin)
-        else:
-            ref = gtsam.Values(cur)     # a snapshot: the estimate changes in place (extra keys are unused)
-        if ref is at or not self.mode.freeze_linearization or self.truth is not None:
-            # the reference is the point of this linearization: d = 0
-            d, J = np.zeros(Layout.of(rest).dim), self.mode.reference_jacobian(rest, ref)
-        else:
             d, J = self.mode.local(rest, ref, cur)
+        else:
+            # the point this system was linearized at, where the prior is exact (d = 0): the last
+            # step's snapshot, or a copy of the estimate (it changes in place; extra keys are unused)
+            ref = at if at is not None else gtsam.Values(cur)
+            d, J = np.zeros(Layout.of(rest).dim), self.mode.reference_jacobian(rest, ref)
         if self.mode.identity_jacobian:
             Hp, gp = Hn, gn - Hn @ d
         else:
