@@ -29,7 +29,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import vins_graph._threads  # noqa: E402,F401  (one BLAS thread per process)
-from vins_graph.study.reproduce import map_jobs  # noqa: E402
+from vins_graph.study.reproduce import map_jobs, simulated  # noqa: E402
 
 SIGMAS = (0.1, 1.0, 5.0, 20.0, 60.0)
 METHODS = ("mvins:std", "mvins:ri", "mvins:oc")
@@ -39,8 +39,7 @@ VISION_AFTER_S = 6.5
 def one_run(method, sigma, trajectory, duration, seed, vision_after):
     import numpy as np
     from vins_graph.estimators import RunConfig, run_method
-    from vins_graph.sim import SimConfig, simulate
-    ds = simulate(SimConfig(trajectory=trajectory, duration=duration, seed=seed, mag_scene="dipoles"))
+    ds = simulated(trajectory=trajectory, duration=duration, seed=seed, mag_scene="dipoles")
     est = run_method(method, ds, RunConfig(init="draw", init_yaw_sigma_deg=sigma,
                                            options={"vision_after_s": vision_after})).estimate
     return method, sigma, np.asarray(est.t), np.asarray(est.p_GI[:, 0]), np.sqrt(est.cov[:, 2, 2])

@@ -39,7 +39,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 import vins_graph._threads  # noqa: E402,F401  (one BLAS thread per process)
-from vins_graph.study.reproduce import map_jobs  # noqa: E402
+from vins_graph.study.reproduce import map_jobs, simulated  # noqa: E402
 
 TRAJECTORIES = ("circle", "figure8", "sine3d", "udel_gore", "euroc_V1_01_easy")
 METHODS = ("mvins:std", "mvins:ri", "mvins:oc", "smoother:invariant[magnetometer=true]")
@@ -54,8 +54,7 @@ def one_run(label, spec, duration, seed, method, sigma):
     import numpy as np
     from vins_graph.estimators import RunConfig, run_method
     from vins_graph.eval.metrics import path_length
-    from vins_graph.sim import SimConfig, simulate
-    ds = simulate(SimConfig(trajectory=spec, duration=duration, seed=seed, mag_scene="dipoles"))
+    ds = simulated(trajectory=spec, duration=duration, seed=seed, mag_scene="dipoles")
     est = run_method(method, ds, RunConfig(init="truth", init_yaw_sigma_deg=sigma)).estimate
     gt = ds.groundtruth.at(est.t)
     from scipy.spatial.transform import Rotation
@@ -75,9 +74,8 @@ def fig4_run(spec, duration, seed, method, sigma):
     import numpy as np
     from vins_graph.estimators import RunConfig, run_method
     from vins_graph.eval.metrics import pose_errors
-    from vins_graph.sim import SimConfig, simulate
     from scipy.spatial.transform import Rotation
-    ds = simulate(SimConfig(trajectory=spec, duration=duration, seed=seed, mag_scene="dipoles"))
+    ds = simulated(trajectory=spec, duration=duration, seed=seed, mag_scene="dipoles")
     est = run_method(method, ds, RunConfig(init="truth", init_yaw_sigma_deg=sigma)).estimate
     gt = ds.groundtruth.at(est.t[-1:])
     theta, dp = pose_errors(Rotation.from_quat(gt.q_GI), gt.p_GI, Rotation.from_quat(est.q_GI[-1:]), est.p_GI[-1:])
@@ -91,7 +89,7 @@ def fig4(label, spec, duration, seed, methods, runs, jobs):
     """Caruso Fig. 4: ``runs`` runs of Traj1 at the small sigma; final NEES and the final positions' spread."""
     import numpy as np
     methods = [m for m in methods if m != SMOOTHER]
-    tasks = [(spec, duration, seed + i, m, SIGMAS[0]) for m in methods for i in range(runs)]
+    tasks = [(spec, duration, seed + i, m, SIGMAS[0]) for i in range(runs) for m in methods]   # a seed's together
     rows = map_jobs(fig4_run, tasks, jobs)
     out = {}
     for m in methods:

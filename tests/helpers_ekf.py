@@ -21,7 +21,7 @@ def observability_ratios(ds, variants, options=None):
 
     O stacks every measurement Jacobian times the transition matrices back to the start, at each
     variant's own linearization points; N is its basis of the four directions at the start, and
-    of each SLAM feature at its initialization.
+    of each SLAM feature at its initialization (and of the field B with ``magnetometer``).
     """
     ratios, counters = {}, {}
     for name in variants:
@@ -29,6 +29,8 @@ def observability_ratios(ds, variants, options=None):
         variant = make_variant(name)
         f = MsckfFilter(ds, RunConfig(init="draw", options=options or {}), variant, recorder=rec)
         N0 = variant.start_basis((f.R, f.p, f.v), f.truth)
+        if f.field is not None:             # the magnetometer's world field B: its rows of the directions
+            N0 = np.vstack([N0, f.field.basis_block(f.field.B)])
         f.run()
         O = rec.matrix
         N0 = rec.basis(N0)

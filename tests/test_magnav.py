@@ -2,11 +2,12 @@
 import numpy as np
 import pytest
 
+from helpers_ekf import observability_ratios
 from vins_graph.cli import main
 from vins_graph.ekf.imu import ImuNoise
 from vins_graph.estimators import RunConfig, resolve_initial, run_method
 from vins_graph.eval.evaluate import evaluate
-from vins_graph.lie import SO3
+from vins_graph.lie import SO3, numerical_jacobian
 from vins_graph.magnav.filter import (FB, N_STATE, TH, RightInvariantError, WorldError, interval,
                                       MagInertialFilter)
 from vins_graph.magnetic import fit_field
@@ -63,15 +64,12 @@ def test_phi_matches_finite_differences_of_the_discrete_model(short, coords):
     M1 = coords.state_map(p1, v1, B1)
     Phi = M1 @ Phi_w @ np.linalg.inv(M0)
     end = (R1, p1, v1, state[3], state[4], B1)
-    num = np.zeros((N_STATE, N_STATE))
-    h = 1e-6
-    for i in range(N_STATE):
-        e = np.zeros(N_STATE)
-        e[i] = h
-        plus, minus = (interval(_perturb(coords, state, s * e), *args) for s in (1, -1))
-        ends = [(x[0], x[1], x[2], state[3] + s * e[9:12], state[4] + s * e[12:15], x[3])
-                for x, s in ((plus, 1), (minus, -1))]
-        num[:, i] = (_errors(coords, end, ends[0]) - _errors(coords, end, ends[1])) / (2 * h)
+
+    def propagated(e):
+        R, p, v, B = interval(_perturb(coords, state, e), *args)[:4]
+        return R, p, v, state[3] + e[9:12], state[4] + e[12:15], B     # the biases do not propagate
+
+    num = numerical_jacobian(propagated, np.zeros(N_STATE), minus=lambda a, _: _errors(coords, end, a))
     scale = np.abs(Phi).max(axis=0)
     assert np.abs(num - Phi).max(axis=0).max() / scale.min() < 1e-6, np.abs(num - Phi).max()
     assert np.abs(Phi[FB, FB] - np.eye(3)).max() < 1e-12     # B enters its own row with the identity
@@ -213,25 +211,13 @@ def mid():
     return simulate(SimConfig(duration=20.0, seed=8, mag_scene="dipoles"))
 
 
-def _mvins_observability(ds, variant_name):
-    from vins_graph.ekf import MsckfFilter, ObservabilityRecorder, make_variant
-    rec = ObservabilityRecorder()
-    variant = make_variant(variant_name)
-    f = MsckfFilter(ds, RunConfig(init="draw", options={"magnetometer": True}), variant, recorder=rec)
-    N0 = np.vstack([variant.start_basis((f.R, f.p, f.v), f.truth), f.field.basis_block(f.field.B)])
-    res = f.run()
-    O = rec.matrix
-    assert O.shape[1] == 18 and res.info["counters"]["mag_updates"] > 90
-    return np.linalg.norm(O @ N0, axis=0) / (np.linalg.norm(O) * np.linalg.norm(N0, axis=0))
-
-
 def test_mvins_observability(short):
     """ri and oc keep the four unobservable directions through visual and magnetic updates; std sees yaw."""
+    rel, counters = observability_ratios(short, ["ri", "oc", "std"], {"magnetometer": True})
+    assert all(c["mag_updates"] > 90 for c in counters.values()), counters
     for name in ("ri", "oc"):
-        rel = _mvins_observability(short, name)
-        assert rel.max() < 1e-6, (name, rel)
-    std = _mvins_observability(short, "std")
-    assert std[0] > 1e-6 and std[1:].max() < 1e-6, std
+        assert rel[name].max() < 1e-6, (name, rel[name])
+    assert rel["std"][0] > 1e-6 and rel["std"][1:].max() < 1e-6, rel["std"]
 
 
 @pytest.mark.parametrize("variant", ["std", "ri", "oc"])

@@ -5,7 +5,7 @@ from gtsam.symbol_shorthand import M, X
 from scipy.spatial.transform import Rotation
 
 from factors.magnetic import gradient_factor_covariance, mag_field_factor, mag_gradient_factor
-from vins_graph.lie import SO3
+from vins_graph.lie import SO3, numerical_jacobian
 from vins_graph.magnetic import fit_field
 from vins_graph.sim import SimConfig, simulate
 
@@ -19,24 +19,20 @@ def _values(rng):
 
 
 def _check_jacobians(factor, values, keys, h=1e-6):
-    """Each analytic block against central differences of the whitened error under values.retract."""
+    """Each analytic column against central differences of the whitened error under values.retract."""
     A, _ = factor.linearize(values).jacobian()      # whitened, columns in the order of the keys
     dims = [6 if gtsam.Symbol(k).chr() == ord("x") else 3 for k in keys]
-    col = 0
-    for key, dim in zip(keys, dims):
-        for i in range(dim):
-            steps = []
-            for sign in (1, -1):
-                delta = gtsam.VectorValues()
-                for k2, d2 in zip(keys, dims):
-                    e = np.zeros(d2)
-                    if k2 == key:
-                        e[i] = sign * h
-                    delta.insert(k2, e)
-                steps.append(factor.whitenedError(values.retract(delta)))
-            num = (steps[0] - steps[1]) / (2 * h)
-            assert np.allclose(A[:, col], num, atol=1e-6 * max(1.0, np.abs(num).max())), (key, i)
-            col += 1
+    offsets = np.cumsum([0] + dims)
+
+    def retract(vals, d):
+        delta = gtsam.VectorValues()
+        for k, o, n in zip(keys, offsets, dims):
+            delta.insert(k, d[o:o + n])
+        return vals.retract(delta)
+
+    num = numerical_jacobian(factor.whitenedError, values, dim=sum(dims), eps=h, plus=retract)
+    for col in range(sum(dims)):
+        assert np.allclose(A[:, col], num[:, col], atol=1e-6 * max(1.0, np.abs(num[:, col]).max())), col
 
 
 def test_field_factor_jacobians():

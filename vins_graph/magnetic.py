@@ -67,6 +67,22 @@ class FieldFit:
                                           "times ill-conditioned)")
         return self
 
+    @property
+    def counters(self):
+        """The samples the fit left out, as run.json counts them."""
+        return {"mag_skipped_saturated": self.skipped_saturated,
+                "mag_skipped_ill_conditioned": self.skipped_ill_conditioned}
+
+
+def field_fit_for(dataset, what, how="--mag-scene earth|dipoles|FILE"):
+    """The array fit of ``dataset`` for ``what`` (the method needing it): one clear line when the data
+    have no magnetometer or fewer than two usable samples."""
+    if dataset.mag is None or dataset.calibration.magnetometer is None:
+        from .errors import ConfigError
+        raise ConfigError(f"{what} needs magnetometer data (mag.csv and the calibration's array); "
+                          f"simulate with {how}")
+    return fit_field(dataset.mag, dataset.calibration.magnetometer).require(what)
+
 
 def vec_of_free():
     L = np.zeros((9, 5))

@@ -25,11 +25,11 @@ import numpy as np
 from ..conventions import UP_G as UP
 from ..errors import ConfigError
 from ..lie import SO3
-from ..magnetic import fit_field
+from ..magnetic import field_fit_for
 from .imu import TH
 
-# the magneto-inertial block of vins_graph.magnav.filter, imported where it runs (that module builds on
-# this package's IMU model)
+# the magneto-inertial block (R, p, v, biases, B) shared with vins_graph.magnav.filter, which is
+# imported where it runs (that module builds on this package's IMU model)
 N_STATE, FB = 18, slice(15, 18)
 
 SUPPORTED = ("std", "ri", "oc")
@@ -39,19 +39,16 @@ class FieldState:
     """The field estimate, its array fit and the B rows of propagation and update."""
 
     def __init__(self, filt, dataset):
-        if dataset.mag is None or dataset.calibration.magnetometer is None:
-            raise ConfigError(f"the magnetometer option (mvins:{filt.variant.name}, or magnetometer=true) needs "
-                              "magnetometer data (mag.csv and the calibration's array); simulate with --mag-scene")
+        self.fit = field_fit_for(dataset, f"the magnetometer option (mvins:{filt.variant.name}, or "
+                                          "magnetometer=true)", how="--mag-scene")
         if filt.variant.name not in SUPPORTED:
             raise ConfigError(f"the magnetometer is supported with the variants {', '.join(SUPPORTED)}, "
                               f"not {filt.variant.name!r}")
         self.f = filt
-        self.fit = fit_field(dataset.mag, dataset.calibration.magnetometer).require(f"mvins:{filt.variant.name}")
         self.invariant = filt.coords.name == "right-invariant"
         self.oc = filt.variant.name == "oc"
         self.B = self.B_first = None          # B_first: the last propagated B (OC's basis)
-        self.counts = {"mag_skipped_saturated": self.fit.skipped_saturated,
-                       "mag_skipped_ill_conditioned": self.fit.skipped_ill_conditioned}
+        self.counts = dict(self.fit.counters)
         self.warnings = list(self.fit.warnings)
 
     # ------------------------------------------------------------ coordinates
@@ -125,7 +122,7 @@ class FieldState:
 def _yaw(p, v, B):
     """The yaw direction of the 18-state IMU block in world-frame error."""
     from ..magnav.filter import WorldError
-    return WorldError.basis(p, v, B)[:, 0]
+    return WorldError.yaw_direction(p, v, B)
 
 
 def _oc_transition(Phi, n0, n1):

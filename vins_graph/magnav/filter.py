@@ -51,16 +51,15 @@ from __future__ import annotations
 import numpy as np
 
 from ..conventions import UP_G
-from ..ekf.imu import ImuNoise, integrate
+from ..ekf.field import FB, N_STATE
+from ..ekf.imu import BA, BG, TH, ImuNoise, P, V, integrate
 from ..errors import ConfigError, DatasetError
 from ..estimators import RunResult, resolve_initial
 from ..io import Estimate
 from ..io.mag import gradient_design
 from ..lie import SO3
-from ..magnetic import vec_of_free, fit_field
+from ..magnetic import field_fit_for, vec_of_free
 
-TH, P, V, BG, BA, FB = (slice(3 * i, 3 * i + 3) for i in range(6))
-N_STATE = 18
 DEFAULTS = {"gradient_warn_uT_per_m": None}   # None: 3x the norm of each fit's gradient noise
 
 
@@ -82,11 +81,18 @@ class WorldError:
         return SO3.exp(dx[TH]) @ R, p + dx[P], v + dx[V], Bw + dx[FB]
 
     @staticmethod
+    def yaw_direction(p, v, Bw):
+        """The yaw direction (18,) at an estimate, in world-frame error: g x (p, v, B), and g on theta."""
+        n = np.zeros(N_STATE)
+        n[TH] = UP_G
+        n[P], n[V], n[FB] = np.cross(UP_G, p), np.cross(UP_G, v), np.cross(UP_G, Bw)
+        return n
+
+    @staticmethod
     def basis(p, v, Bw):
         """The four unobservable directions (18x4: yaw, x, y, z) at an estimate, in world-frame error."""
         N = np.zeros((N_STATE, 4))
-        N[TH, 0] = UP_G
-        N[P, 0], N[V, 0], N[FB, 0] = np.cross(UP_G, p), np.cross(UP_G, v), np.cross(UP_G, Bw)
+        N[:, 0] = WorldError.yaw_direction(p, v, Bw)
         N[P, 1:4] = np.eye(3)
         return N
 
@@ -182,9 +188,6 @@ def interval(state, ts, gyro, accel, G_a, G_b, C_g, gravity, noise: ImuNoise):
 
 class MagInertialFilter:
     def __init__(self, dataset, config, variant):
-        if dataset.mag is None or dataset.calibration.magnetometer is None:
-            raise ConfigError(f"mi:{variant} needs magnetometer data (mag.csv and the calibration's magnetometer "
-                              "array); simulate with --mag-scene earth|dipoles|FILE")
         if variant not in VARIANTS:
             raise ConfigError(f"unknown mi variant {variant!r} ({', '.join(VARIANTS)})")
         unknown = set(config.options) - set(DEFAULTS)
@@ -197,12 +200,10 @@ class MagInertialFilter:
         self.calib = dataset.calibration
         self.gravity = np.asarray(self.calib.gravity, dtype=float)
         self.noise = ImuNoise(self.calib)
-        self.fit = fit_field(dataset.mag, self.calib.magnetometer)
-        self.fit.require(f"mi:{variant}")
+        self.fit = field_fit_for(dataset, f"mi:{variant}")
         self.init = resolve_initial(dataset, config)
         self.warnings = list(self.fit.warnings)
-        self.counters = {"mag_updates": 0, "mag_skipped_saturated": self.fit.skipped_saturated,
-                         "mag_skipped_ill_conditioned": self.fit.skipped_ill_conditioned}
+        self.counters = {"mag_updates": 0, **self.fit.counters}
 
     def _initialize(self):
         """State and P at the initial time, B from the fit interpolated there."""

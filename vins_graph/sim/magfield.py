@@ -50,11 +50,11 @@ class MagScene:
     dipole_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))   # (K, 3) A m^2
     name: str = "earth"
 
-    def field_and_gradient(self, p):
-        """``(B (N, 3), G (N, 3, 3))`` at world points ``p`` (N, 3)."""
+    def field_and_gradient(self, p, gradient=True):
+        """``(B (N, 3), G (N, 3, 3))`` at world points ``p`` (N, 3); ``G`` None without ``gradient``."""
         p = np.atleast_2d(np.asarray(p, dtype=float))
         B = np.broadcast_to(self.earth_uT, p.shape).copy()
-        G = np.zeros((len(p), 3, 3))
+        G = np.zeros((len(p), 3, 3)) if gradient else None
         if len(self.dipole_p):
             r = p[:, None, :] - self.dipole_p[None]                       # (N, K, 3)
             d2 = np.einsum("nki,nki->nk", r, r)
@@ -64,15 +64,17 @@ class MagScene:
             mr = np.einsum("nki,nki->nk", r, np.broadcast_to(m, r.shape))
             B += MU0_4PI_UT * np.einsum("nk,nki->ni", 3 * mr * inv5, r) \
                 - MU0_4PI_UT * np.einsum("nk,ki->ni", inv3, self.dipole_m)
-            sym = (np.einsum("nki,nkj->nkij", np.broadcast_to(m, r.shape), r)
-                   + np.einsum("nki,nkj->nkij", r, np.broadcast_to(m, r.shape))
-                   + mr[..., None, None] * np.eye(3))
-            G += MU0_4PI_UT * (np.einsum("nk,nkij->nij", 3 * inv5, sym)
-                               - np.einsum("nk,nki,nkj->nij", 15 * mr * inv5 * inv_d ** 2, r, r))
+            if gradient:
+                sym = (np.einsum("nki,nkj->nkij", np.broadcast_to(m, r.shape), r)
+                       + np.einsum("nki,nkj->nkij", r, np.broadcast_to(m, r.shape))
+                       + mr[..., None, None] * np.eye(3))
+                G += MU0_4PI_UT * (np.einsum("nk,nkij->nij", 3 * inv5, sym)
+                                   - np.einsum("nk,nki,nkj->nij", 15 * mr * inv5 * inv_d ** 2, r, r))
         return B, G
 
     def field_at(self, p):
-        return self.field_and_gradient(p)[0]
+        """B (N, 3) alone: the array's sensors need no gradient (a fifth of the cost)."""
+        return self.field_and_gradient(p, gradient=False)[0]
 
     def transformed(self, R_w, t_w):
         """The scene in a world moved by x' = R_w x + t_w (moments are vectors, they rotate)."""

@@ -204,15 +204,11 @@ class FixedLagSmoother:
     # ------------------------------------------------------------ helpers
     def _magnetometer(self, dataset):
         from vins_graph.errors import ConfigError
-        from vins_graph.magnetic import fit_field
-        if dataset.mag is None or dataset.calibration.magnetometer is None:
-            raise ConfigError("the smoother's magnetometer option needs magnetometer data (mag.csv and the "
-                              "calibration's array); simulate with --mag-scene")
+        from vins_graph.magnetic import field_fit_for
+        fit = field_fit_for(dataset, "the smoother's magnetometer option", how="--mag-scene")
         if self.opts.ground_truth_linearization and dataset.magfield is None:
             raise ConfigError("ground_truth_linearization with the magnetometer needs the true field (magfield.csv)")
-        fit = fit_field(dataset.mag, dataset.calibration.magnetometer).require(f"smoother:{self.mode.name}")
-        self.counters.update(mag_skipped_saturated=fit.skipped_saturated,
-                             mag_skipped_ill_conditioned=fit.skipped_ill_conditioned)
+        self.counters.update(fit.counters)
         self.warnings.extend(fit.warnings)
         return fit
 

@@ -29,6 +29,22 @@ def resolve_trajectories(names, folder):
     return out
 
 
+def simulated(**sim):
+    """``simulate(SimConfig(**sim))``, kept for this process's next tasks: a reproduction's tasks share
+    a few data sets (one per trajectory or seed), ordered so that a data set's tasks come together."""
+    import json
+    from ..sim import SimConfig, simulate
+    key = json.dumps(sim, sort_keys=True, default=str)
+    if key not in _SIMULATED:
+        while len(_SIMULATED) >= 2:            # memory stays flat: a 172 s trajectory is a few hundred MB
+            _SIMULATED.pop(next(iter(_SIMULATED)))
+        _SIMULATED[key] = simulate(SimConfig(**sim))
+    return _SIMULATED[key]
+
+
+_SIMULATED: dict = {}
+
+
 def map_jobs(fn, tasks, jobs=1):
     """``[fn(*t) for t in tasks]``, in worker processes when ``jobs > 1`` (results in task order)."""
     if jobs > 1 and len(tasks) > 1:
