@@ -92,3 +92,24 @@ def gradient_factor_covariance(R0, R1, dp_G, C_g0, C_g1, floor_uT=1e-4):
     S = R0.T @ R1
     D = 0.5 * (gradient_design(b)[:, 3:] + S @ gradient_design(c)[:, 3:])
     return D @ (0.5 * (C_g0 + C_g1)) @ D.T + floor_uT ** 2 * np.eye(3)
+
+
+def keyframe_magnetic_factors(fit, k, t, T, prev=None):
+    """What keyframe k (time t, pose T) adds: M(k)'s start value R z, its field factor and, with
+    ``prev = (kp, t_p, T_p)``, the gradient factor from keyframe kp.
+
+    ``fit`` is the array's :class:`vins_graph.magnetic.FieldFit`; returns (M_start, [(oldest keyframe,
+    factor), ...]), the oldest keyframe being where a fixed-lag window absorbs the factor.
+    """
+    from gtsam.symbol_shorthand import M, X
+    z, G, C = fit.at(t)
+    R = T.rotation().matrix()
+    added = [(k, mag_field_factor(X(k), M(k), z, C[:3, :3]))]
+    if prev is not None:
+        kp, t_p, T_p = prev
+        zp, Gp, Cp = fit.at(t_p)
+        cov = gradient_factor_covariance(T_p.rotation().matrix(), R, T.translation() - T_p.translation(),
+                                         Cp[3:, 3:], C[3:, 3:])
+        added.append((kp, mag_gradient_factor(X(kp), M(kp), X(k), M(k), Gp, G, cov)))
+    return R @ z, added
+

@@ -34,7 +34,7 @@ def test_batch_optimizes_the_whole_graph_and_writes_covariances(circle):
     from vins_graph.smoother import offline
     from vins_graph.smoother.problem import Options
     start = run_method("smoother:invariant", ds, RunConfig(initial=init))
-    graph, values, _ = offline.build_graph(ds, init, Options(), start, "explicit")
+    graph, values, _, _ = offline.build_graph(ds, init, Options(), start, "explicit")
     result, info = offline.optimize(graph, values, 100, 1e-6)
     _, again = offline.optimize(graph, result, 100, 1e-9)
     assert again["final_error"] > info["final_error"] * (1 - 1e-5)

@@ -74,12 +74,53 @@ def test_the_magnetometer_makes_the_smoother_more_accurate():
     assert 0.2 < mag.nees_ori < 8 and 0.2 < mag.nees_pos < 8
 
 
+@pytest.fixture(scope="module")
+def twelve_seconds():
+    return simulate(SimConfig(duration=12.0, seed=8, mag_scene="dipoles"))
+
+
+def test_offline_batch_takes_the_magnetometer(twelve_seconds):
+    """Every keyframe's field and gradient factors in the whole graph: measured 0.012 m against 0.071 m
+    without (seed 4: 0.015 against 0.077)."""
+    ds = twelve_seconds
+    plain = evaluate(run_method("offline:batch", ds, RunConfig()).estimate, ds.groundtruth)
+    r = run_method("offline:batch", ds, RunConfig(options=MAG))
+    mag = evaluate(r.estimate, ds.groundtruth)
+    assert mag.ate_m < 0.5 * plain.ate_m, (mag.ate_m, plain.ate_m)
+    assert 0.2 < mag.nees_ori < 8 and 0.2 < mag.nees_pos < 8
+    c = r.info["counters"]
+    assert c["mag_skipped_saturated"] == 0 and c["mag_skipped_ill_conditioned"] == 0
+    # one field factor per keyframe, one gradient factor per interval
+    from vins_graph.smoother import offline
+    from vins_graph.smoother.problem import Options
+    init = resolve_initial(ds, RunConfig())
+    start = run_method("smoother:invariant", ds, RunConfig(initial=init, options=MAG))
+    graph, values, times, fit = offline.build_graph(ds, init, Options.from_dict(MAG), start, "explicit")
+    fields = [k for k in values.keys() if gtsam.Symbol(k).chr() == ord("m")]
+    assert fit is not None and len(fields) == len(times)
+    custom = sum(isinstance(graph.at(i), gtsam.CustomFactor) for i in range(graph.size()))
+    assert custom == 2 * len(times) - 1 + len(start.info.get("static_keyframes", [])), custom
+
+
+def test_gtsam_batch_takes_the_magnetometer(twelve_seconds):
+    """gtsam's own smoother marginalizes M(k) with its keyframe.  Its fixed damping leaves it short of
+    the optimum (the module notes), so only a bound: measured 0.050 m (0.045 without; seed 4: 0.038
+    against 0.31)."""
+    ds = twelve_seconds
+    r = run_method("gtsam:batch", ds, RunConfig(options=MAG))
+    mag = evaluate(r.estimate, ds.groundtruth)
+    assert mag.ate_m < 0.15 and mag.ate_deg < 1.0, mag
+    assert np.all(np.isfinite(r.estimate.cov))
+    c = r.info["counters"]
+    assert c["gtsam_exceptions"] == 0 and c["mag_skipped_saturated"] == 0
+
+
 def test_bad_input(tmp_path, capsys):
     from vins_graph.io import write_dataset
     write_dataset(simulate(SimConfig(duration=1.0, seed=1)), tmp_path / "ds")
     for method, message in (("smoother:invariant", "needs magnetometer data"),
-                            ("gtsam:batch", "does not take the magnetometer"),
-                            ("offline:batch", "does not take the magnetometer")):
+                            ("gtsam:batch", "needs magnetometer data"),
+                            ("offline:batch", "needs magnetometer data")):
         out = tmp_path / "out"
         assert main(["run", "--data", str(tmp_path / "ds"), "--method", method, "--set", "magnetometer=true",
                      "--out", str(out)]) == 2

@@ -5,7 +5,8 @@ marginal factors are LinearContainerFactors and enforceConsistency is on),
 ``gtsam:isam2`` is ``IncrementalFixedLagSmoother`` (relinearizeSkip = 1).
 Both get the factors of ``smoother:*``: the same joint initial prior (a
 LinearContainerFactor at x0 with the full P0), the same IMU factors and the
-same smart factors (:class:`.problem.TrackBook`), with one difference, the
+same smart factors (:class:`.problem.TrackBook`) and, with ``magnetometer=true``,
+the same field variables and magnetic factors (:mod:`factors.magnetic`), with one difference, the
 usual practice with gtsam's smoothers (as in Kimera-VIO): before a keyframe
 leaves the window its observations are taken out of every smart factor
 (:meth:`.problem.TrackBook.drop_keyframe`), so that gtsam marginalizes only the
@@ -45,12 +46,13 @@ import time
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, V, X
+from gtsam.symbol_shorthand import B, M, V, X
 
 from factors.invariant_prior import pose_tangent_to_world
+from factors.magnetic import keyframe_magnetic_factors
 
 from .modes import StdMode, initial_information, nullspace_gtsam
-from .problem import ImuStream, TrackBook, anchored, imu_params, keyframe_keys, keyframe_schedule
+from .problem import ImuStream, TrackBook, anchored, imu_params, key_dim, keyframe_keys, keyframe_schedule
 
 
 def initial_prior_factor(initial, nullspace_free=False):
@@ -74,9 +76,6 @@ def initial_prior_factor(initial, nullspace_free=False):
 
 class GtsamFixedLag:
     def __init__(self, dataset, initial, variant, opts):
-        if opts.magnetometer:
-            from ..errors import ConfigError
-            raise ConfigError(f"gtsam:{variant} does not take the magnetometer yet (smoother:* does)")
         self.variant, self.opts = variant, opts
         self.ds, self.initial, self.origin = anchored(dataset, initial)
         dataset, initial = self.ds, self.initial
@@ -105,12 +104,20 @@ class GtsamFixedLag:
             p.setRelinearizeThreshold(opts.relinearize_threshold)
             self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, p)
         self.counters = dict(gtsam_exceptions=0, iterations=0)
+        self.mag_fit = None
+        if opts.magnetometer:
+            from ..magnetic import field_fit_for
+            self.mag_fit = field_fit_for(dataset, f"gtsam:{variant} with magnetometer=true", how="--mag-scene")
+            self.counters.update(self.mag_fit.counters)
         self.timing = dict(build=[], optimize=[], marginalize=[])
         self.online, self.smoothed = [], {}
         self.window: list[int] = []
         self.times = {}
         self.estimate = gtsam.Values()
         self._cov_cache = None            # (estimate, keys, inverse window Hessian)
+
+    def _kf_keys(self, k):
+        return keyframe_keys(k) + ([M(k)] if self.mag_fit is not None else [])
 
     def _graph(self):
         graph = gtsam.NonlinearFactorGraph()
@@ -135,7 +142,7 @@ class GtsamFixedLag:
         other factor is linearized at the estimate, as gtsam's LM does.
         """
         est = self.smoother.calculateEstimate()
-        keys = [key for k in self.window for key in keyframe_keys(k)]
+        keys = [key for k in self.window for key in self._kf_keys(k)]
         H = self._hessian(self._graph(), est, keys)
         N = nullspace_gtsam(est, keys)
         lam = np.linalg.eigvalsh(H)[-1]
@@ -148,9 +155,9 @@ class GtsamFixedLag:
 
     def _row(self, k, est, cov):
         T, v, b = est.atPose3(X(k)), est.atVector(V(k)), est.atConstantBias(B(k))
-        M = pose_tangent_to_world(T.rotation().matrix())
+        to_world = pose_tangent_to_world(T.rotation().matrix())
         return (self.times[k], T.translation() + self.origin, T.rotation().toQuaternion(), v, b.gyroscope(),
-                b.accelerometer(), M @ cov @ M.T)
+                b.accelerometer(), to_world @ cov @ to_world.T)
 
     def _covariance(self, k, est):
         """Marginal covariance of X(k) in gtsam's Pose3 tangent.
@@ -163,12 +170,12 @@ class GtsamFixedLag:
         try:
             if self.variant == "isam2":
                 return self.smoother.marginalCovariance(X(k))
-            keys = [key for j in self.window if est.exists(X(j)) for key in keyframe_keys(j)]
+            keys = [key for j in self.window if est.exists(X(j)) for key in self._kf_keys(j)]
             cached = self._cov_cache
             # the graph only changes in update(), which also replaces the estimate object
             if cached is None or cached[0] is not est or cached[1] != keys:
                 cached = self._cov_cache = (est, keys, np.linalg.inv(self._hessian(self._graph(), est, keys)))
-            i = keys.index(X(k)) // 3 * 15
+            i = sum(key_dim(key) for key in keys[:keys.index(X(k))])
             return cached[2][i:i + 6, i:i + 6]
         except (RuntimeError, np.linalg.LinAlgError):
             self.counters["gtsam_exceptions"] += 1
@@ -192,7 +199,15 @@ class GtsamFixedLag:
                 theta.insert(V(k), nav.velocity())
                 theta.insert(B(k), b)
                 new.add(gtsam.CombinedImuFactor(X(kp), V(kp), X(k), V(k), B(kp), B(k), pim))
-            for key in keyframe_keys(k):
+            if self.mag_fit is not None:
+                # the world field M(k) with its field factor, and the gradient factor from kp (gtsam
+                # marginalizes them with the keyframes they touch)
+                prev = None if k == 0 else (kp, self.times[kp], self.estimate.atPose3(X(kp)))
+                M_k, added = keyframe_magnetic_factors(self.mag_fit, k, t, theta.atPose3(X(k)), prev)
+                theta.insert(M(k), M_k)
+                for _, f in added:
+                    new.add(f)
+            for key in self._kf_keys(k):
                 stamps[key] = t
             self.window.append(k)
             self.times[k] = t

@@ -14,7 +14,10 @@ smoother (same factor stream, :mod:`.problem`):
   the relative decrease of the error falls below ``offline_rel_tol``, with a
   progress bar on long runs;
 * marginal covariances from ``gtsam.Marginals`` at the optimum (the file's
-  world-frame pose convention).
+  world-frame pose convention);
+* with ``magnetometer=true``, the world field M(k) at every keyframe with the
+  smoother's field and gradient factors (:mod:`factors.magnetic`), M(k)
+  starting from the fit seen at the start pose.
 
 Options (``--set``): ``offline_iterations`` (100), ``offline_rel_tol`` (1e-6),
 ``init_method`` (``smoother:invariant``); every ``smoother:*`` option also
@@ -26,13 +29,15 @@ import sys
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, V, X
+from gtsam.symbol_shorthand import B, M, V, X
 
 from factors.invariant_prior import pose_tangent_to_world
+from factors.magnetic import keyframe_magnetic_factors
 from factors.zero_velocity import body_velocity_factor, zero_motion_factor
 
 from ..errors import ConfigError, DivergenceError
 from ..estimators import RunConfig, RunResult, register, resolve_initial, run_method
+from ..magnetic import field_fit_for
 from . import rows_to_estimate
 from .baselines import initial_prior_factor
 from .problem import ImuStream, Options, TrackBook, anchored, imu_params, keyframe_schedule
@@ -57,26 +62,26 @@ class OfflineBatch:
             raise ConfigError(f"bad offline option value ({exc})") from None
         if not own["init_method"].startswith(("smoother:", "gtsam:")):
             raise ConfigError(f"init_method must be a smoother:* or gtsam:* method, got {own['init_method']!r}")
-        if options.get("magnetometer"):
-            raise ConfigError("offline:batch does not take the magnetometer yet (smoother:* does)")
         initial = resolve_initial(dataset, config)
         start = run_method(own["init_method"], dataset, RunConfig(initial=initial, options=options))
         opts = Options.from_dict(options)
         if own["offline_landmarks"] not in ("smart", "explicit"):
             raise ConfigError(f"offline_landmarks must be smart or explicit, got {own['offline_landmarks']!r}")
-        graph, values, times = build_graph(dataset, initial, opts, start, own["offline_landmarks"])
+        graph, values, times, fit = build_graph(dataset, initial, opts, start, own["offline_landmarks"])
         result, info = optimize(graph, values, iterations, rel_tol, progress=len(times) >= PROGRESS_KEYFRAMES)
         estimate = to_estimate(graph, result, times, anchored(dataset, initial)[2])
         info.update(start_method=own["init_method"], start_real_time_factor=start.info.get("real_time_factor"),
                     keyframes=len(times), factors=graph.size(),
-                    static_keyframes=len(start.info.get("static_keyframes", [])))
+                    static_keyframes=len(start.info.get("static_keyframes", [])), **(fit.counters if fit else {}))
         return RunResult(estimate, {"counters": info, "options": {**own, **options}},
                          extra={"estimate_start": start.extra.get("estimate_smoothed", start.estimate)})
 
 
 def build_graph(dataset, initial, opts, start, landmarks="smart"):
-    """The full factor graph and the start values, in the smoother's anchored world."""
+    """The full factor graph, the start values, the keyframe times and the array fit (None without the
+    magnetometer), in the smoother's anchored world."""
     ds, init, origin = anchored(dataset, initial)
+    fit = field_fit_for(ds, "offline:batch with magnetometer=true", how="--mag-scene") if opts.magnetometer else None
     schedule = keyframe_schedule(ds, init.t, opts.keyframe_period_s)
     times = np.array([s[0] for s in schedule])
     est = start.extra.get("estimate_smoothed", start.estimate)
@@ -93,6 +98,14 @@ def build_graph(dataset, initial, opts, start, landmarks="smart"):
     graph = gtsam.NonlinearFactorGraph()
     prior, _ = initial_prior_factor(init)
     graph.add(prior)
+    if fit is not None:
+        # M(k) from the fit at the start poses; the field and gradient factors of every keyframe
+        for k in range(len(times)):
+            prev = None if k == 0 else (k - 1, times[k - 1], values.atPose3(X(k - 1)))
+            M_k, added = keyframe_magnetic_factors(fit, k, times[k], values.atPose3(X(k)), prev)
+            values.insert(M(k), M_k)
+            for _, f in added:
+                graph.add(f)
     imu = ImuStream(ds.imu, imu_params(ds.calibration), opts.max_imu_gap_s)
     for k in range(1, len(times)):
         pim = imu.preintegrate(times[k - 1], times[k], values.atConstantBias(B(k - 1)))
@@ -111,7 +124,7 @@ def build_graph(dataset, initial, opts, start, landmarks="smart"):
             graph.add(book._make_factor(tr))
     else:
         add_landmarks(graph, values, tracks, book, opts)
-    return graph, values, times
+    return graph, values, times, fit
 
 
 def add_landmarks(graph, values, tracks, book, opts):

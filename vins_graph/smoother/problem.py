@@ -101,8 +101,9 @@ class Options:
     zupt, zupt_*        smoother:*: zero-velocity detection (:mod:`vins_graph.zupt`); a static
                         keyframe gets a zero-motion factor to the previous one and a zero
                         body-velocity factor (:mod:`factors.zero_velocity`)
-    magnetometer        smoother:*: the world field M(k) at each keyframe with the array's field
-                        and gradient factors (:mod:`factors.magnetic`; needs mag.csv; off)
+    magnetometer        the world field M(k) at each keyframe with the array's field and
+                        gradient factors (:mod:`factors.magnetic`; needs mag.csv; off), in
+                        smoother:*, gtsam:* and offline:batch
     """
     lag: int | None = None
     lag_s: float = 2.0

@@ -218,18 +218,10 @@ class FixedLagSmoother:
 
     def _add_magnetic(self, k, kp):
         """M(k) from the fitted field at the predicted pose, its field factor and the gradient factor from kp."""
-        from factors.magnetic import gradient_factor_covariance, mag_field_factor, mag_gradient_factor
-        z, G, C = self.mag_fit.at(self.times[k])
-        T = self.values.atPose3(X(k))
-        R = T.rotation().matrix()
-        self.values.insert(M(k), R @ z)
-        added = [(k, mag_field_factor(X(k), M(k), z, C[:3, :3]))]
-        if kp is not None:
-            zp, Gp, Cp = self.mag_fit.at(self.times[kp])
-            Tp = self.values.atPose3(X(kp))
-            cov = gradient_factor_covariance(Tp.rotation().matrix(), R, T.translation() - Tp.translation(),
-                                             Cp[3:, 3:], C[3:, 3:])
-            added.append((kp, mag_gradient_factor(X(kp), M(kp), X(k), M(k), Gp, G, cov)))
+        from factors.magnetic import keyframe_magnetic_factors
+        prev = None if kp is None else (kp, self.times[kp], self.values.atPose3(X(kp)))
+        M_k, added = keyframe_magnetic_factors(self.mag_fit, k, self.times[k], self.values.atPose3(X(k)), prev)
+        self.values.insert(M(k), M_k)
         for oldest, f in added:
             self.mag_factors.setdefault(oldest, []).append(f)
             if self.history is not None:
