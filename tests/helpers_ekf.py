@@ -30,7 +30,7 @@ def observability_ratios(ds, variants, options=None):
         f = MsckfFilter(ds, RunConfig(init="draw", options=options or {}), variant, recorder=rec)
         N0 = variant.start_basis((f.R, f.p, f.v), f.truth)
         if f.field is not None:             # the magnetometer's world field B: its rows of the directions
-            N0 = np.vstack([N0, f.field.basis_block(f.field.B)])
+            N0 = np.vstack([N0, f.field.start_basis()])
         f.run()
         O = rec.matrix
         N0 = rec.basis(N0)

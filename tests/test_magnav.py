@@ -212,15 +212,16 @@ def mid():
 
 
 def test_mvins_observability(short):
-    """ri and oc keep the four unobservable directions through visual and magnetic updates; std sees yaw."""
-    rel, counters = observability_ratios(short, ["ri", "oc", "std"], {"magnetometer": True})
+    """ri, oc and ideal keep the four unobservable directions through visual and magnetic updates;
+    std sees yaw."""
+    rel, counters = observability_ratios(short, ["ri", "oc", "ideal", "std"], {"magnetometer": True})
     assert all(c["mag_updates"] > 90 for c in counters.values()), counters
-    for name in ("ri", "oc"):
+    for name in ("ri", "oc", "ideal"):
         assert rel[name].max() < 1e-6, (name, rel[name])
     assert rel["std"][0] > 1e-6 and rel["std"][1:].max() < 1e-6, rel["std"]
 
 
-@pytest.mark.parametrize("variant", ["std", "ri", "oc"])
+@pytest.mark.parametrize("variant", ["std", "ri", "oc", "ideal"])
 def test_mvins_world_transform_moves_estimates_exactly(mid, variant):
     init = resolve_initial(mid, RunConfig(init="draw"))
     R_w, t_w = SO3.exp([0, 0, -0.8]), np.array([-15.0, 35.0, 2.0])
@@ -232,11 +233,11 @@ def test_mvins_world_transform_moves_estimates_exactly(mid, variant):
 
 def test_mvins_ri_is_heading_invariant_and_std_is_not(mid):
     diff = {}
-    for v in ("std", "ri", "oc"):
+    for v in ("std", "ri", "oc", "ideal"):
         a, b = (run_method(f"mvins:{v}", mid, RunConfig(init="draw", init_yaw_sigma_deg=s)).estimate
                 for s in (0.1, 30.0))
         diff[v] = np.abs(a.p_GI - b.p_GI).max()
-    assert diff["ri"] < 1e-6 and diff["oc"] < 1e-6 and diff["std"] > 1e-4, diff
+    assert diff["ri"] < 1e-6 and diff["oc"] < 1e-6 and diff["ideal"] < 1e-6 and diff["std"] > 1e-4, diff
 
 
 def test_the_magnetometer_makes_the_msckf_more_accurate(mid):
@@ -256,6 +257,22 @@ def test_mvins_bad_input(tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and message in err and "Traceback" not in err, err
         assert not (out / "run.json").exists()
+
+
+def test_mvins_ideal_needs_the_true_field(short):
+    import dataclasses
+    from vins_graph.errors import ConfigError
+    with pytest.raises(ConfigError, match="mvins:ideal .* no magfield.csv"):
+        run_method("mvins:ideal", dataclasses.replace(short, magfield=None), RunConfig())
+
+
+def test_mvins_ideal_is_as_accurate_as_ri(mid):
+    """Jacobians at the truth, the field's included: within 10 % of ri (measured on 30 s, seeds 31-34 of
+    circle and figure8: 0.025-0.030 m, within 3 % of ri's)."""
+    ri = evaluate(run_method("mvins:ri", mid, RunConfig()).estimate, mid.groundtruth)
+    ideal = evaluate(run_method("mvins:ideal", mid, RunConfig()).estimate, mid.groundtruth)
+    assert ideal.ate_m < 1.1 * ri.ate_m, (ideal.ate_m, ri.ate_m)
+    assert 0.2 < ideal.nees_ori < 8 and 0.2 < ideal.nees_pos < 8
 
 
 def test_saturated_samples_are_skipped_counted_and_warned(short):

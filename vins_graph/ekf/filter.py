@@ -156,6 +156,7 @@ class Truth:
         self._gt = gt
         lm = dataset.landmarks
         self._lm = {} if lm is None else dict(zip(np.asarray(lm["id"]).tolist(), np.asarray(lm["p_G"], float)))
+        self._field = dataset.magfield                  # the true world field and gradient, or None
         self._R_a, self._t_a = np.eye(3), np.zeros(3)
         if align_to is not None:
             R_t, p_t, _ = self.state(t0)
@@ -173,6 +174,10 @@ class Truth:
         R, p, v, _, _ = gt.state(float(np.clip(t, gt.t[0], gt.t[-1])))
         A = self._R_a
         return A @ R, A @ p + self._t_a, A @ v
+
+    def field(self, t):
+        """The true world field B (3,) at t (magfield.csv, moved like the poses)."""
+        return self._R_a @ self._field.B_at(t)
 
     def landmarks(self, ids):
         """(F, 3) true landmark positions, NaN where unknown."""

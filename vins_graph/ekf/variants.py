@@ -424,18 +424,29 @@ class Ideal(Std):
     def start_basis(self, first, truth):
         return self.coords.basis(truth.initial[1], truth.initial[2], R_c=truth.initial[0])
 
-    def initial_covariance(self, init, truth):
-        # P0 = P_base + s^2 n n^T with P_base diagonal and n the yaw direction at the initial estimate
-        # (about whichever vertical axis the world's P0 was built for; its theta_z entry is 1).  Like every
-        # other Jacobian of this variant, n is moved to the truth: n + (0, g x (p_true - p), g x (v_true - v)).
+    @staticmethod
+    def yaw_inflation(init, truth):
+        """(s^2, n, n_true) of P0's yaw inflation, or None without one.
+
+        P0 = P_base + s^2 n n^T with P_base diagonal and n the yaw direction at the initial estimate
+        (about whichever vertical axis the world's P0 was built for; its theta_z entry is 1).  Like every
+        other Jacobian of this variant, n is moved to the truth: n + (0, g x (p_true - p), g x (v_true - v)).
+        """
         s2 = np.deg2rad(init.yaw_sigma_deg) ** 2
         if s2 == 0:
-            return init.P0.copy()
+            return None
         n = init.P0[:, 2] / s2
         n[2] = 1.0
         n_true = n.copy()
         n_true[P] += np.cross(UP_G, truth.initial[1] - init.p_GI)
         n_true[V] += np.cross(UP_G, truth.initial[2] - init.v_GI)
+        return s2, n, n_true
+
+    def initial_covariance(self, init, truth):
+        yaw = self.yaw_inflation(init, truth)
+        if yaw is None:
+            return init.P0.copy()
+        s2, n, n_true = yaw
         return init.P0 + s2 * (np.outer(n_true, n_true) - np.outer(n, n))
 
 

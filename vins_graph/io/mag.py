@@ -119,6 +119,10 @@ class MagFieldTruth:
     def transformed(self, R_w):
         return MagFieldTruth(self.t, self.B_G @ R_w.T, R_w @ self.G_G @ R_w.T)
 
+    def B_at(self, t):
+        """B_G (3,) at time t, linear between samples."""
+        return np.array([np.interp(t, self.t, self.B_G[:, i]) for i in range(3)])
+
 
 def write_mag(path, mag: MagData):
     write_csv(path, MAG_COLUMNS, [mag.t, mag.sensor, *mag.B.T], [TIME_FMT, "%d"] + ["%.6f"] * 3)

@@ -234,7 +234,7 @@ class FixedLagSmoother:
             R, p, v, bg, ba = self.ds.groundtruth.state(t)
             insert_state(vals, k, gtsam.Pose3(gtsam.Rot3(R), p), v, gtsam.imuBias.ConstantBias(ba, bg))
             if field is not None:
-                vals.insert(M(k), np.array([np.interp(t, field.t, field.B_G[:, i]) for i in range(3)]))
+                vals.insert(M(k), field.B_at(t))
         return vals
 
     def window_keys(self):
