@@ -56,3 +56,27 @@ def test_bad_options(circle, options, message):
     ds, init, _ = circle
     with pytest.raises(ConfigError, match=message):
         run_method("offline:batch", ds, RunConfig(initial=init, options=options))
+
+
+def test_sparse_marginals_equal_gtsams_and_serve_where_gtsam_refuses(circle, monkeypatch):
+    """gtsam 4.3's Cholesky refuses some whole graphs (2 of 10 30 s circle runs, seeds 6001 and 6007);
+    the sparse LU of the scaled information gives the same blocks (measured 4.7e-7 relative here)."""
+    from gtsam.symbol_shorthand import X
+    from vins_graph.smoother import offline
+    from vins_graph.smoother.problem import Options
+    ds, init, r = circle
+    assert r.info["counters"]["marginals_sparse_fallback"] == 0
+    start = run_method("smoother:invariant", ds, RunConfig(initial=init))
+    graph, values, times, _ = offline.build_graph(ds, init, Options(), start, "explicit")
+    result, _ = offline.optimize(graph, values, 100, 1e-6)
+    keys = [X(k) for k in range(len(times))]
+    a = offline.gtsam_pose_covariances(graph, result, keys)
+    b = offline.sparse_pose_covariances(graph, result, keys)
+    assert max(np.abs(a[k] - b[k]).max() / np.abs(a[k]).max() for k in keys) < 1e-5
+
+    def refuse(*args):
+        raise RuntimeError("Indeterminant linear system detected")
+    monkeypatch.setattr(offline, "gtsam_pose_covariances", refuse)
+    again = run_method("offline:batch", ds, RunConfig(initial=init))
+    assert again.info["counters"]["marginals_sparse_fallback"] == 1
+    np.testing.assert_allclose(again.estimate.cov, r.estimate.cov, rtol=1e-4, atol=1e-12)

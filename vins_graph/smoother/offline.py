@@ -14,7 +14,9 @@ smoother (same factor stream, :mod:`.problem`):
   the relative decrease of the error falls below ``offline_rel_tol``, with a
   progress bar on long runs;
 * marginal covariances from ``gtsam.Marginals`` at the optimum (the file's
-  world-frame pose convention);
+  world-frame pose convention), or, where gtsam 4.3's Cholesky refuses the
+  graph, the same blocks from a sparse LU (counted as
+  ``marginals_sparse_fallback``);
 * with ``magnetometer=true``, the world field M(k) at every keyframe with the
   smoother's field and gradient factors (:mod:`factors.magnetic`), M(k)
   starting from the fit seen at the start pose.
@@ -69,9 +71,9 @@ class OfflineBatch:
             raise ConfigError(f"offline_landmarks must be smart or explicit, got {own['offline_landmarks']!r}")
         graph, values, times, fit = build_graph(dataset, initial, opts, start, own["offline_landmarks"])
         result, info = optimize(graph, values, iterations, rel_tol, progress=len(times) >= PROGRESS_KEYFRAMES)
-        estimate = to_estimate(graph, result, times, anchored(dataset, initial)[2])
-        info.update(start_method=own["init_method"], start_real_time_factor=start.info.get("real_time_factor"),
-                    keyframes=len(times), factors=graph.size(),
+        estimate, fallback = to_estimate(graph, result, times, anchored(dataset, initial)[2])
+        info.update(marginals_sparse_fallback=int(fallback), start_method=own["init_method"],
+                    start_real_time_factor=start.info.get("real_time_factor"), keyframes=len(times), factors=graph.size(),
                     static_keyframes=len(start.info.get("static_keyframes", [])), **(fit.counters if fit else {}))
         return RunResult(estimate, {"counters": info, "options": {**own, **options}},
                          extra={"estimate_start": start.extra.get("estimate_smoothed", start.estimate)})
@@ -199,22 +201,75 @@ def optimize(graph, values, iterations, rel_tol, progress=False):
 
 
 def to_estimate(graph, values, times, origin):
-    """Rows with gtsam.Marginals pose covariances in the file's world-frame convention."""
-    covs = {}
+    """(estimate, fallback): rows with marginal pose covariances in the file's world-frame convention.
+
+    gtsam.Marginals first; where gtsam 4.3's Cholesky refuses the graph (its pivot test, as
+    for iSAM2: :mod:`.baselines`), the same marginals from a sparse LU of the Jacobi-scaled
+    information matrix (:func:`sparse_pose_covariances`).
+    """
+    keys = [X(k) for k in range(len(times))]
     try:
-        marginals = gtsam.Marginals(graph, values)
-        # one joint marginal per chunk of keyframes: a query per key walks the Bayes tree each time
-        # (0.4 s apiece on 20 s of the circle), a chunk of 50 costs about the same as one key
-        for a in range(0, len(times), MARGINAL_CHUNK):
-            keys = [X(k) for k in range(a, min(a + MARGINAL_CHUNK, len(times)))]
-            joint = marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
-            covs.update({key: joint.at(key, key) for key in keys})
+        return _rows(gtsam_pose_covariances(graph, values, keys), values, times, origin), False
     except RuntimeError:
-        covs = {}
+        return _rows(sparse_pose_covariances(graph, values, keys), values, times, origin), True
+
+
+def _rows(covs, values, times, origin):
     rows = []
     for k, t in enumerate(times):
         T, v, b = values.atPose3(X(k)), values.atVector(V(k)), values.atConstantBias(B(k))
         M = pose_tangent_to_world(T.rotation().matrix())
         rows.append((float(t), T.translation() + origin, T.rotation().toQuaternion(), v, b.gyroscope(),
-                     b.accelerometer(), M @ covs.get(X(k), np.full((6, 6), np.nan)) @ M.T))
+                     b.accelerometer(), M @ covs[X(k)] @ M.T))
     return rows_to_estimate(rows)
+
+
+def gtsam_pose_covariances(graph, values, keys):
+    """{key: 6x6 marginal covariance} from gtsam.Marginals (RuntimeError where it refuses the graph)."""
+    marginals = gtsam.Marginals(graph, values)
+    covs = {}
+    # one joint marginal per chunk of keyframes: a query per key walks the Bayes tree each time
+    # (0.4 s apiece on 20 s of the circle), a chunk of 50 costs about the same as one key
+    for a in range(0, len(keys), MARGINAL_CHUNK):
+        chunk = keys[a:a + MARGINAL_CHUNK]
+        joint = marginals.jointMarginalCovariance(gtsam.KeyVector(chunk))
+        covs.update({key: joint.at(key, key) for key in chunk})
+    return covs
+
+
+def sparse_pose_covariances(graph, values, keys):
+    """{key: 6x6 marginal covariance}: blocks of the inverse information matrix A^T A, by a sparse LU.
+
+    The columns of gtsam's sparse Jacobian follow the sorted keys; the matrix is scaled to a unit
+    diagonal first (the window mixes information of 1e10 and 1), so that the LU's rounding is relative
+    to each variable's own scale.
+    """
+    import scipy.sparse
+    import scipy.sparse.linalg
+    gfg = graph.linearize(values)
+    order = sorted(gfg.keys())
+    dims = [_dim(k) for k in order]
+    offset = dict(zip(order, np.concatenate([[0], np.cumsum(dims)[:-1]]).astype(int)))
+    n = int(sum(dims))
+    i, j, v = gfg.sparseJacobian_()
+    a = j <= n                                         # the last column is b
+    A = scipy.sparse.csr_matrix((v[a], (i[a].astype(int) - 1, j[a].astype(int) - 1)), shape=(int(i.max()), n))
+    H = (A.T @ A).tocsc()
+    d = 1.0 / np.sqrt(H.diagonal())
+    lu = scipy.sparse.linalg.splu((scipy.sparse.diags(d) @ H @ scipy.sparse.diags(d)).tocsc())
+    covs = {}
+    for c in range(0, len(keys), MARGINAL_CHUNK):
+        chunk = keys[c:c + MARGINAL_CHUNK]
+        cols = np.concatenate([offset[k] + np.arange(6) for k in chunk])
+        E = np.zeros((n, len(cols)))
+        E[cols, np.arange(len(cols))] = d[cols]
+        Y = d[:, None] * lu.solve(E)                   # columns of H^-1
+        for m, k in enumerate(chunk):
+            blk = Y[offset[k] + np.arange(6)][:, 6 * m:6 * m + 6]
+            covs[k] = 0.5 * (blk + blk.T)
+    return covs
+
+
+def _dim(key):
+    kind = chr(gtsam.Symbol(key).chr())
+    return {"x": 6, "b": 6}.get(kind, 3)                  # poses and biases; velocities, fields, landmarks
