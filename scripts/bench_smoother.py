@@ -7,9 +7,12 @@ default lag (``--lag N`` keyframes to change it), and
 prints the real-time factor, the mean wall time per keyframe (build /
 optimize / marginalize) and the ratios against gtsam:batch and gtsam:isam2.
 ``--profile METHOD`` adds a cProfile summary of that method's run.
+``--repeat N`` runs every method N times, interleaved, and takes the ratios
+from each method's median (the time of one run varies by 10-30 % on a shared
+machine).
 
     python scripts/bench_smoother.py --duration 60
-    python scripts/bench_smoother.py --data euroc
+    python scripts/bench_smoother.py --data euroc --repeat 3
 """
 import argparse
 import cProfile
@@ -19,14 +22,51 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import vins_graph._threads  # noqa: E402,F401  (one BLAS thread: the benchmark is on one core)
 
 
-def main(argv=None):
+def run_one(m, ds, init, args, profile, label):
+    """One run of method m; prints its line and returns its mean wall time per keyframe (ms)."""
     from vins_graph.errors import VinsGraphError
-    from vins_graph.estimators import RunConfig, resolve_initial, run_method, split_method_list
+    from vins_graph.estimators import RunConfig, run_method
+    # on EuRoC the table's settings (gtsam:isam2 only runs there with gtsam marginalizing the smart
+    # factors itself; with the views dropped it stops at keyframe 95)
+    if args.data == "euroc":
+        from euroc_table import method_options as euroc_options
+        options = euroc_options(m, args.lag)
+    else:
+        options = {"lag": args.lag} if args.lag else {}
+    cfg = RunConfig(initial=init, options=options)
+    prof = cProfile.Profile() if profile else None
+    start = time.perf_counter()
+    if prof:
+        prof.enable()
+    try:
+        r = run_method(m, ds, cfg)
+    except VinsGraphError as exc:
+        print(f"{label:20s} failed: {' '.join(str(exc).split())}", flush=True)
+        return None
+    finally:
+        if prof:
+            prof.disable()
+    wall = time.perf_counter() - start
+    tm = r.info["timing"]
+    print(f"{label:20s} RTF {args.duration / wall:6.2f}x  per keyframe {tm['per_keyframe_mean_ms']:7.2f} ms "
+          f"(build {tm['build']['mean_ms']:.2f}, optimize {tm['optimize']['mean_ms']:.2f}, "
+          f"marginalize {tm['marginalize']['mean_ms']:.2f})", flush=True)
+    if prof:
+        s = io.StringIO()
+        pstats.Stats(prof, stream=s).sort_stats(args.profile_sort).print_stats(args.profile_lines)
+        print(s.getvalue())
+    return tm["per_keyframe_mean_ms"]
+
+
+def main(argv=None):
+    from vins_graph.estimators import RunConfig, resolve_initial, split_method_list
     from vins_graph.sim import SimConfig, simulate
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -36,12 +76,15 @@ def main(argv=None):
     ap.add_argument("--profile", default=None, help="method to profile")
     ap.add_argument("--profile-sort", default="tottime", help="cProfile sort key (tottime, cumtime)")
     ap.add_argument("--profile-lines", type=int, default=15, help="lines of the profile to print")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="runs of every method, interleaved; the ratios use each method's median (default 1)")
     ap.add_argument("--data", choices=("circle", "euroc"), default="circle",
                     help="the simulated circle (seed 1), or the built-in 30 s of EuRoC V1_01_easy from its "
                          "static initialization at 5 s, where gtsam:isam2 runs (it stops on the circle)")
     args = ap.parse_args(argv)
+    if args.repeat < 1:
+        ap.error("--repeat must be at least 1")
     if args.data == "euroc":
-        from euroc_table import method_options as euroc_options
         from vins_graph.io.eqvio import load_builtin
         from vins_graph.static_init import static_initialization
         ds = load_builtin(duration=min(args.duration, 30.0))
@@ -51,36 +94,20 @@ def main(argv=None):
         ds = simulate(SimConfig(trajectory="circle", duration=args.duration, seed=1, max_features=100))
         init = resolve_initial(ds, RunConfig(init="draw"))
     per_kf = {}
-    for m in split_method_list(args.methods):
-        # on EuRoC the table's settings (gtsam:isam2 only runs there with gtsam marginalizing the smart
-        # factors itself; with the views dropped it stops at keyframe 95)
-        if args.data == "euroc":
-            options = euroc_options(m, args.lag)
-        else:
-            options = {"lag": args.lag} if args.lag else {}
-        cfg = RunConfig(initial=init, options=options)
-        prof = cProfile.Profile() if m == args.profile else None
-        start = time.perf_counter()
-        if prof:
-            prof.enable()
-        try:
-            r = run_method(m, ds, cfg)
-        except VinsGraphError as exc:
-            print(f"{m:20s} failed: {' '.join(str(exc).split())}", flush=True)
-            continue
-        finally:
-            if prof:
-                prof.disable()
-        wall = time.perf_counter() - start
-        tm = r.info["timing"]
-        per_kf[m] = tm["per_keyframe_mean_ms"]
-        print(f"{m:20s} RTF {args.duration / wall:6.2f}x  per keyframe {tm['per_keyframe_mean_ms']:7.2f} ms "
-              f"(build {tm['build']['mean_ms']:.2f}, optimize {tm['optimize']['mean_ms']:.2f}, "
-              f"marginalize {tm['marginalize']['mean_ms']:.2f})", flush=True)
-        if prof:
-            s = io.StringIO()
-            pstats.Stats(prof, stream=s).sort_stats(args.profile_sort).print_stats(args.profile_lines)
-            print(s.getvalue())
+    methods = split_method_list(args.methods)
+    for rep in range(args.repeat):
+        # interleaved repeats: a slow spell of the machine then costs every method alike
+        for m in methods:
+            if rep and m not in per_kf:
+                continue                 # failed the first time
+            ms = run_one(m, ds, init, args, profile=m == args.profile and rep == 0,
+                         label=m if args.repeat == 1 else f"{m} [{rep + 1}/{args.repeat}]")
+            if ms is not None:
+                per_kf.setdefault(m, []).append(ms)
+    per_kf = {m: float(np.median(v)) for m, v in per_kf.items()}
+    if args.repeat > 1:
+        for m, v in per_kf.items():
+            print(f"{m:20s} median per keyframe {v:7.2f} ms over {args.repeat} runs")
     for base in ("gtsam:batch", "gtsam:isam2"):
         if base in per_kf:
             for m, v in per_kf.items():

@@ -61,6 +61,9 @@ STEPS = [
     ("fej_scale_check", "where FEJ loses consistency: along-track velocity NEES of EKF and smoother variants, "
      "FEJ's measurement Jacobian split into rotations and positions (issues 3 and 4)",
      ["--out", "{dir}/fej_scale.json", "--jobs", "{jobs}", "--runs", "10", "--duration", "60"]),
+    ("slam_consistency_check", "where the EKF with 40 SLAM features loses position consistency on the slow "
+     "circle: feature NEES at initialization and over its life (issue 16)",
+     ["--out", "{dir}/slam_consistency.json", "--jobs", "{jobs}", "--runs", "4", "--duration", "60"]),
     ("smoother_consistency:heading", "smoother heading invariance, yaw sigma 0.1 vs 30 deg, 60 s (issue 4)",
      ["--heading", "--duration", "60", "--out", "{dir}/heading.json"]),
     ("smoother_consistency:nullspace", "smoother nullspace energy after 30 s (issue 4)",
@@ -90,9 +93,10 @@ STEPS = [
     ("euroc_table", "EuRoC V1_01_easy accuracy table and heading invariance (issue 6)",
      ["--json", "{dir}/euroc_table.json", "--markdown", "{dir}/report.md", "--heading-check"]),
     ("bench_ekf", "MSCKF timing benchmark (issue 3)", ["--out", "{dir}", "--jobs", "{jobs}"]),
-    ("bench_smoother", "smoother timing on the 60 s circle at the defaults (issues 4 and 15)", ["--duration", "60"]),
+    ("bench_smoother", "smoother timing on the 60 s circle at the defaults (issues 4 and 15)",
+     ["--duration", "60", "--repeat", "3"]),
     ("bench_smoother:euroc", "smoother timing on EuRoC V1_01 at the defaults, with gtsam:isam2 (issue 15)",
-     ["--data", "euroc"]),
+     ["--data", "euroc", "--repeat", "3"]),
     ("bench_frontend", "feature-tracking front-end benchmark (issue 6)", ["--json", "{dir}/bench_frontend.json"]),
     ("ekf_heading_invariance", "EKF heading invariance and yaw sigma with 20 SLAM features, 60 s (issue 16)",
      ["--set", "slam_features=20", "--jobs", "{jobs}", "--json", "{dir}/heading.json"]),

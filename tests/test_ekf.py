@@ -1,4 +1,5 @@
 """The MSCKF EKF: Jacobians, covariance mapping, observability, invariance, bad input."""
+import re
 import numpy as np
 import pytest
 from helpers_ekf import circle_dataset as make_dataset, observability_ratios
@@ -530,3 +531,41 @@ def test_fejt_keeps_first_estimate_baselines_and_gains_less_scale_information(tm
         fej, fejt = s[f"{family}:fej"], s[f"{family}:fejt"]
         assert fejt["baseline_first"] < 0.6 * fej["baseline_first"], (family, fej, fejt)
         assert fejt["rms_sigma"] > 1.1 * fej["rms_sigma"], (family, fej, fejt)
+
+
+def test_slam_consistency_check_numbers(tmp_path, capsys):
+    """The script's position NEES equals the evaluation's on the same run; the feature NEES of
+    ekf:ideal at initialization is chi-square(3)-like; features outside world coordinates show '-'."""
+    mod = load_script("slam_consistency_check")
+    seed, logs = mod.one_run(1000, 3.0, ["ekf:ideal", "ekf:ri"], "circle", 40)
+    from vins_graph.eval import evaluate
+    from vins_graph.io import Estimate
+    from vins_graph.sim import SimConfig, simulate
+    ds = simulate(SimConfig(trajectory="circle", duration=3.0, seed=seed, pixel_noise_px=1.0, max_features=100))
+    for m in ("ekf:ideal", "ekf:ri"):
+        cfg = RunConfig(init="draw", options={"slam_features": 40}, seed=seed)
+        cfg.initial = resolve_initial(ds, cfg)
+        est = run_method(m, ds, cfg).estimate
+        ev = evaluate(est, Estimate.from_groundtruth(ds.groundtruth), align="none")
+        assert abs(np.mean(logs[m]["pos"]) - ev.nees_pos) < 1e-6 * ev.nees_pos, (m, ev.nees_pos)
+    init = np.array([x[1] for x in logs["ekf:ideal"]["init"]])
+    assert len(init) >= 20 and 1.0 < init.mean() < 6.0, init.mean()
+    assert logs["ekf:ri"]["init"] == [] and logs["ekf:ri"]["life"] == []
+    life = np.array(logs["ekf:ideal"]["life"])
+    assert len(life) > 100 and np.all(np.isfinite(life)) and np.all(life[:, 1:4] > 0)
+    # the common share: 1 for one relative depth error shared by a frame's features (a scale error),
+    # about 1/n for independent ones
+    rng = np.random.default_rng(3)
+    for shared, lo, hi in ((True, 0.999, 1.001), (False, 0.0, 0.2)):
+        rows = [(t, 3.0, 1.0, 2.0, (0.05 * (1 + t % 3) if shared else rng.normal(0, 0.05)), 0.01)
+                for t in range(30) for _ in range(20)]
+        fake = [{"x": {"pos": [3.0], "init": [(0.0, 3.0, 3.0)], "life": rows}}]
+        share = mod.summarize(fake, ["x"], 2.0)["x"]["common_share"]
+        assert lo < share < hi, (shared, share)
+    out = tmp_path / "scc.json"
+    assert mod.main(["--runs", "1", "--duration", "3", "--methods", "ekf:ideal,ekf:ri", "--out", str(out)]) == 0
+    import json
+    summary = json.loads(out.read_text())["summary"]
+    text = capsys.readouterr().out
+    assert re.search(rf"^ekf:ideal\s+{summary['ekf:ideal']['pos_nees']:.2f}\s", text, re.M), text
+    assert re.search(r"^ekf:ri\s+[\d.]+\s+-\s+-", text, re.M), text

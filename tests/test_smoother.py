@@ -311,12 +311,14 @@ def test_lag_in_seconds_sets_the_keyframes_and_lag_overrides_it(short):
 
 
 def test_invariant_local_matches_the_per_keyframe_definitions():
-    """The vectorized prior map against factors.invariant_prior's error and M(X), keyframe by keyframe."""
+    """The vectorized prior map against factors.invariant_prior's error and M(X), keyframe by keyframe:
+    e = M(X_ref)^-1 xi and K = M(X_ref)^-1 M(X), the field M in the keyframe's group (SE_3(3))."""
+    from gtsam.symbol_shorthand import M as MK
     from factors.invariant_prior import invariant_error, invariant_jacobian
     from vins_graph.lie import SO3
     from vins_graph.smoother.modes import InvariantMode
     rng = np.random.default_rng(5)
-    keys = [X(3), V(3), B(3), X(4), X(5), V(5)]
+    keys = [X(3), V(3), B(3), X(4), X(5), V(5), MK(5)]
     ref, cur = gtsam.Values(), gtsam.Values()
     for vals, s in ((ref, 0.0), (cur, 0.05)):
         for k in (3, 4, 5):
@@ -324,22 +326,33 @@ def test_invariant_local_matches_the_per_keyframe_definitions():
             vals.insert(X(k), gtsam.Pose3(gtsam.Rot3(R), rng.normal(size=3)))
         for k in (3, 5):
             vals.insert(V(k), rng.normal(size=3))
+        vals.insert(MK(5), 40 * rng.normal(size=3))
         vals.insert(B(3), gtsam.imuBias.ConstantBias(rng.normal(size=3), rng.normal(size=3)))
     d, J = InvariantMode().local(keys, ref, cur)
+
+    def group(vals, k):
+        """(R, p, v, M) and the 12 x 12 M(X) with the field's rows (theta, p, v, M)."""
+        T = vals.atPose3(X(k))
+        R, p = T.rotation().matrix(), T.translation()
+        v = vals.atVector(V(k)) if vals.exists(V(k)) else np.zeros(3)
+        f = vals.atVector(MK(k)) if vals.exists(MK(k)) else np.zeros(3)
+        Mx = np.eye(12)
+        Mx[0:9, 0:9] = invariant_jacobian(R, p, v)
+        Mx[9:12, 0:3] = SO3.hat(f) @ R
+        return R, p, v, f, Mx
+
     o = 0
-    for k in (3, 4, 5):
-        T, T0 = cur.atPose3(X(k)), ref.atPose3(X(k))
-        has_v = cur.exists(V(k))
-        v, v0 = (cur.atVector(V(k)), ref.atVector(V(k))) if has_v else (np.zeros(3), np.zeros(3))
-        xi = invariant_error(T.rotation().matrix(), T.translation(), v, T0.rotation().matrix(), T0.translation(), v0)
-        M = invariant_jacobian(T.rotation().matrix(), T.translation(), v)
-        np.testing.assert_allclose(d[o:o + 6], xi[0:6], atol=1e-12)
-        np.testing.assert_allclose(J[o:o + 6, o:o + 6], M[0:6, 0:6], atol=1e-12)
-        if has_v:
-            np.testing.assert_allclose(d[o + 6:o + 9], xi[6:9], atol=1e-12)
-            np.testing.assert_allclose(J[o + 6:o + 9, o:o + 6], M[6:9, 0:6], atol=1e-12)
-            np.testing.assert_allclose(J[o + 6:o + 9, o + 6:o + 9], np.eye(3), atol=1e-12)
-        o += 9 if has_v else 6
+    for k, rows in ((3, np.r_[0:9]), (4, np.r_[0:6]), (5, np.r_[0:12])):
+        R, p, v, f, Mc = group(cur, k)
+        R0, p0, v0, f0, Mr = group(ref, k)
+        xi = np.concatenate([invariant_error(R, p, v, R0, p0, v0), np.zeros(3)])
+        xi[9:12] = SO3.Jl_inv(xi[0:3]) @ (f - R @ R0.T @ f0)
+        inv_Mr = np.linalg.inv(Mr[np.ix_(rows, rows)])
+        n = len(rows)
+        np.testing.assert_allclose(d[o:o + n], inv_Mr @ xi[rows], atol=1e-12)
+        np.testing.assert_allclose(J[o:o + n, o:o + n], inv_Mr @ Mc[np.ix_(rows, rows)], atol=1e-12)
+        assert not np.any(J[o:o + n, :o]) and not np.any(J[o:o + n, o + n:])
+        o += n
         if k == 3:
             b, b0 = cur.atConstantBias(B(3)).vector(), ref.atConstantBias(B(3)).vector()
             np.testing.assert_allclose(d[o:o + 6], b - b0, atol=1e-12)
@@ -362,32 +375,35 @@ def _random_values(rng, keys):
     return vals
 
 
-@pytest.mark.parametrize("mode", ["invariant", "oc"])
-def test_prior_jacobian_inverse(mode):
-    from vins_graph.smoother.modes import make_mode
-    rng = np.random.default_rng(6)
-    keys = [X(3), V(3), B(3), X(4), X(5), V(5)]
-    ref, cur = _random_values(rng, keys), _random_values(rng, keys)
-    m = make_mode(mode)
-    _, J = m.local(keys, ref, cur)
-    np.testing.assert_allclose(m.inverse(keys, J) @ J, np.eye(len(J)), atol=1e-10)
-
-
 @pytest.mark.parametrize("mode", ["std", "fej", "fejt", "oc", "invariant"])
-def test_reference_jacobian_and_congruence_equal_their_dense_definitions(mode):
-    """The shortcuts of a new prior (J where d = 0) and of J^T H J (block by block) against local() and numpy."""
+def test_prior_coordinates_are_the_tangent_at_the_reference_and_congruence_is_dense(mode):
+    """What the window relies on: at ref every mode's d is GTSAM's tangent to first order (d = 0,
+    J = I = the numerical derivative), so a new prior is the Schur complement as it is; J^T H J
+    (block by block where it can be) equals numpy's."""
+    from vins_graph.lie import numerical_jacobian
     from vins_graph.smoother.modes import make_mode
+    from vins_graph.smoother.problem import key_dim
     rng = np.random.default_rng(8)
     keys = [X(3), V(3), B(3), X(4), X(5), V(5), B(5)]
     ref, cur = _random_values(rng, keys), _random_values(rng, keys)
     m = make_mode(mode)
-    np.testing.assert_allclose(m.reference_jacobian(keys, ref), m.local(keys, ref, ref)[1], rtol=0, atol=1e-12)
+
+    def plus(vals, delta):
+        vv, o = gtsam.VectorValues(), 0
+        for key in keys:
+            vv.insert(key, delta[o:o + key_dim(key)])
+            o += key_dim(key)
+        return vals.retract(vv)
+
+    d0, J0 = m.local(keys, ref, ref)
+    assert np.abs(d0).max() < 1e-12
+    np.testing.assert_allclose(J0, np.eye(len(J0)), rtol=0, atol=1e-12)
+    num = numerical_jacobian(lambda x: m.local(keys, ref, x)[0], ref, dim=len(d0), plus=plus)
+    np.testing.assert_allclose(num, np.eye(len(d0)), atol=1e-7)
     _, J = m.local(keys, ref, cur)
     A = rng.normal(size=J.shape)
     H = A @ A.T
     np.testing.assert_allclose(m.congruence(keys, J, H), J.T @ H @ J, rtol=0, atol=1e-12 * np.abs(H).max())
-    Ji = m.inverse(keys, J)
-    np.testing.assert_allclose(m.congruence(keys, Ji, H), Ji.T @ H @ Ji, rtol=0, atol=1e-10 * np.abs(H).max())
 
 
 def test_layout_add_scatters_keys_in_any_order():
@@ -399,10 +415,32 @@ def test_layout_add_scatters_keys_in_any_order():
     for keys in ([X(0), V(0), X(1), V(1), B(0), B(1)], lay.keys, [V(0), B(0)], [B(1)]):
         i = lay.idx(keys)
         Hs, gs = rng.normal(size=(len(i), len(i))), rng.normal(size=len(i))
-        H, g = np.zeros((lay.dim, lay.dim)), np.zeros(lay.dim)
-        lay.add(H, g, keys, Hs, gs)
-        ref_H, ref_g = np.zeros((lay.dim, lay.dim)), np.zeros(lay.dim)
-        ref_H[np.ix_(i, i)] += Hs
-        ref_g[i] += gs
-        np.testing.assert_array_equal(H, ref_H)
-        np.testing.assert_array_equal(g, ref_g)
+        for order in ("C", "F"):                      # gtsam's arrays are column-major
+            H0 = np.asarray(rng.normal(size=(lay.dim, lay.dim)), order=order)
+            H, g = H0.copy(order=order), np.zeros(lay.dim)
+            lay.add(H, g, keys, Hs, gs)
+            ref_H, ref_g = H0.copy(), np.zeros(lay.dim)
+            ref_H[np.ix_(i, i)] += Hs
+            ref_g[i] += gs
+            np.testing.assert_array_equal(H, ref_H)
+            np.testing.assert_array_equal(g, ref_g)
+
+
+@pytest.mark.parametrize("mode", ["std", "invariant"])
+def test_marginals_equal_the_inverse_of_the_last_hessian(short, mode):
+    """Both ways of reading a marginal off the solve's factorization (the trailing block's triangular
+    inverse for the newest keyframe, a Cholesky solve elsewhere) against inv(H)."""
+    sm = FixedLagSmoother(short, _initial(short), mode, {"lag": 5}).run()
+    keys = sm.last_keys
+    s = 1 / np.sqrt(np.diag(sm.last_H))          # the window's scales differ by 1e10: invert it scaled
+    Sigma = s[:, None] * np.linalg.inv(s[:, None] * sm.last_H * s[None, :]) * s[None, :]
+    from vins_graph.smoother.window import Layout
+    lay = Layout.of(keys)
+    newest, oldest = sm.window[-1], sm.window[0]
+    for sel in ([X(newest)], [X(newest), V(newest)], [B(newest)], [X(oldest)], [X(oldest), X(newest)]):
+        i = lay.idx(sel)
+        ref = Sigma[np.ix_(i, i)]
+        sd = np.sqrt(np.diag(ref))
+        # two inverses of one system agree to its scaled condition number times eps (2e8 here)
+        tol = 100 * np.linalg.cond(s[:, None] * sm.last_H * s[None, :]) * np.finfo(float).eps
+        assert (np.abs(sm.joint_marginal(sel) - ref) / np.outer(sd, sd)).max() < tol, sel

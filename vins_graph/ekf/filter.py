@@ -56,7 +56,7 @@ Its Jacobian is taken at the variant's linearization point of the IMU state
 ``RunResult.info`` holds ``counters`` (features_updated; tracks skipped as
 skipped_short_track, skipped_poor_parallax, skipped_triangulation,
 skipped_chi2; observations_nan; frames_without_features, frames_before_start,
-frames_after_imu; imu_gaps; updates, compressed_updates; zupt_updates, static_frames,
+frames_after_imu, frames_before_vision (``vision_after_s``); imu_gaps; updates, compressed_updates; zupt_updates, static_frames,
 zupt_rejected_imu, zupt_rejected_disparity, zupt_too_few_features) and ``timings``
 (propagate_s, update_s, per_update_s: one entry per camera frame).
 """
@@ -84,7 +84,7 @@ DEFAULTS = {"clones": 11, "max_imu_gap_s": 0.05, "chi2_gate": 0.95, "min_track":
             "magnetometer": False, "vision_after_s": 0.0}
 COUNTERS = ("features_updated", "skipped_short_track", "skipped_poor_parallax", "skipped_triangulation",
             "skipped_chi2", "observations_nan", "frames_without_features", "frames_before_start",
-            "frames_after_imu", "imu_gaps", "updates", "compressed_updates", "zupt_updates")
+            "frames_after_imu", "frames_before_vision", "imu_gaps", "updates", "compressed_updates", "zupt_updates")
 
 
 def parse_options(options):
@@ -825,7 +825,7 @@ class MsckfFilter:
                 continue
             ids, uv = self._clean(t, ids, uv)
             if t < self._t_start + self.opts["vision_after_s"] - 1e-9:
-                self.counters["frames_before_vision"] = self.counters.get("frames_before_vision", 0) + 1
+                self.counters["frames_before_vision"] += 1
                 ids, uv = ids[:0], uv[:0]
             self.step(t, ids, uv)
             rows.append((self.t, self.R, self.p, self.v, self.bg, self.ba, self.pose_covariance()))

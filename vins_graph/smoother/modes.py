@@ -40,16 +40,20 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from factors.invariant_prior import (world_error_to_gtsam,
-                                     world_error_to_invariant)
+from factors.invariant_prior import world_error_to_gtsam
 from vins_graph.conventions import UP_G
 from vins_graph.lie import SO3
 
 from .problem import key_dim, key_kind
 
 _UP_HAT = SO3.hat(UP_G)                 # g x a = _UP_HAT @ a, a matrix product (np.cross is slow on 3-vectors)
+_C1, _C2 = [1, 2, 0], [2, 0, 1]
+
+
+def _cross_rows(a, b):
+    """a x b row by row, (n, 3) arrays (np.cross costs 70 us in its axis handling)."""
+    return a[:, _C1] * b[:, _C2] - a[:, _C2] * b[:, _C1]
 
 
 def _kind(key):
@@ -91,17 +95,13 @@ class PriorMode:
     identity_jacobian = True         # local()'s J is I: the window skips multiplying by it
 
     def local(self, keys, ref, cur):
-        """(d, J): the prior coordinates of cur against ref and dd/d(tangent at cur)."""
+        """(d, J): the prior coordinates of cur against ref and dd/d(tangent at cur).
+
+        Every mode's coordinates are GTSAM's tangent at ``ref`` to first order: at ``cur = ref``,
+        d = 0 and J = I, so a new prior is the marginalization's Schur complement as it is.
+        """
         d = np.concatenate([gtsam_local(k, ref, cur) for k in keys])
         return d, np.eye(len(d))
-
-    def inverse(self, keys, J):
-        """J^-1 of :meth:`local`'s Jacobian."""
-        return np.linalg.inv(J)
-
-    def reference_jacobian(self, keys, ref):
-        """:meth:`local`'s Jacobian at ``cur = ref`` (where d = 0): what a new prior is mapped with."""
-        return np.eye(sum(key_dim(k) for k in keys))
 
     _ref_cache = None        # (id(ref), keys), ref itself (kept alive: its id cannot be reused), value
 
@@ -206,24 +206,31 @@ class OcMode(PriorMode):
         N_cur, N_ref = nullspace_gtsam(cur, keys), self._per_reference(ref, keys, lambda: nullspace_gtsam(ref, keys))
         return d, I - (N_cur - N_ref) @ np.linalg.pinv(N_cur)
 
-    def reference_jacobian(self, keys, ref):
-        return np.eye(sum(key_dim(k) for k in keys))      # N(x) = N(x_ref): J = I
-
-
-def _frame_arrays(values, xs, vs, has_v):
-    """(R (n, 3, 3), p (n, 3), v (n, 3)) of the poses xs and velocities vs (zeros where has_v is False)."""
-    T = [values.atPose3(x) for x in xs]
-    R = np.array([t.rotation().matrix() for t in T])
-    p = np.array([t.translation() for t in T])
-    v = np.array([values.atVector(vk) if h else np.zeros(3) for vk, h in zip(vs, has_v)])
-    return R, p, v
-
 
 class InvariantMode(PriorMode):
-    """Right-invariant keyframe error; a keyframe's V only ever appears in a prior with its X.
+    """Right-invariant keyframe error, seen in the tangent at the prior's reference.
 
-    :meth:`local` is vectorized over the prior's keyframes; J is block diagonal (a 9 x 9 block
-    per keyframe's X and V, the identity on the biases).
+    The coordinates are ``e = M(X_ref)^-1 xi`` with ``xi = Log(X X_ref^-1)``
+    per keyframe (:func:`factors.invariant_prior.invariant_error`) and M(X)
+    its first-order Jacobian (:func:`~factors.invariant_prior.invariant_jacobian`),
+    biases additive.  The fixed map ``M(X_ref)^-1`` changes nothing about
+    the cost (a prior in e with H is one in xi with ``M^-T H M^-1``); it makes
+    e GTSAM's own tangent at the reference to first order (``K = I`` there),
+    so that a new prior is the marginalization's Schur complement as it is,
+    with no inverse or congruence.  At an estimate X the Jacobian is
+    ``K = M(X_ref)^-1 M(X)``, per keyframe (rows theta, p, v, M; columns
+    omega, rho, dv, dM)::
+
+        [ R_0^T R                   0         0   0 ]
+        [ R_0^T [p - p_0]x R        R_0^T R   0   0 ]
+        [ [v - v_0]x R              0         I   0 ]
+        [ [M - M_0]x R              0         0   I ]
+
+    and ``e = (R_0^T phi, R_0^T (xi_p - p_0 x phi), xi_v - v_0 x phi,
+    xi_M - M_0 x phi)``.  Its unobservable directions are
+    ``M(X_ref)^-1 N_xi`` with N_xi constant: the same at every estimate,
+    which is what makes the mode consistent.  :meth:`local` is vectorized over
+    the prior's keyframes.
     """
     name = "invariant"
     identity_jacobian = False
@@ -249,133 +256,85 @@ class InvariantMode(PriorMode):
                 raise ValueError("invariant prior on a velocity or field without its pose")
             frames = sorted(pose, key=lambda k: pose[k])
             bias = [off for (kind, _), off in zip(kinds, offsets) if kind == "b"]
-            self._layouts[key_t] = (o, frames, np.array([pose[k] for k in frames], dtype=int),
-                                    np.array([vel.get(k, -1) for k in frames], dtype=int),
-                                    [keys[i] for i, (kind, _) in enumerate(kinds) if kind == "b"],
-                                    np.array(bias, dtype=int),
-                                    np.array([mag.get(k, -1) for k in frames], dtype=int))
+            xo = np.array([pose[k] for k in frames], dtype=int)
+            vo = np.array([vel.get(k, -1) for k in frames], dtype=int)
+            mo = np.array([mag.get(k, -1) for k in frames], dtype=int)
+            self._layouts[key_t] = (o, frames, xo, vo, [keys[i] for i, (kind, _) in enumerate(kinds) if kind == "b"],
+                                    np.array(bias, dtype=int), mo, _block_groups(xo, vo, mo))
         return self._layouts[key_t]
 
     def local(self, keys, ref, cur):
-        dim, frames, xo, vo, bkeys, bo, mo = self._layout(keys)
-        d = np.zeros(dim)
-        R = p = v = None
+        dim, frames, xo, vo, bkeys, bo, mo, _ = self._layout(keys)
+        d, K = np.zeros(dim), np.zeros((dim, dim))
         if frames:
-            xs = [gtsam.symbol("x", k) for k in frames]
-            vs = [gtsam.symbol("v", k) for k in frames]
-            has_v = vo >= 0
-            R, p, v = _frame_arrays(cur, xs, vs, has_v)
-            R0, p0, v0 = self._ref_arrays(keys, ref)
-            R_E = R @ np.transpose(R0, (0, 2, 1))
+            R, p, v, M = _frame_arrays(cur, frames, vo >= 0, mo >= 0)
+            R0, p0, v0, M0 = self._per_reference(ref, keys, lambda: _frame_arrays(ref, frames, vo >= 0, mo >= 0))
+            R0T = np.transpose(R0, (0, 2, 1))
+            R_E = R @ R0T
             phi = SO3.log_batch(R_E)
             Ji = SO3.Jl_inv_batch(phi)
-            xi_p = np.einsum("nij,nj->ni", Ji, p - np.einsum("nij,nj->ni", R_E, p0))
-            xi_v = np.einsum("nij,nj->ni", Ji, v - np.einsum("nij,nj->ni", R_E, v0))
             r3 = np.arange(3)
-            d[xo[:, None] + r3] = phi
-            d[xo[:, None] + 3 + r3] = xi_p
-            w = np.flatnonzero(has_v)
-            d[vo[w][:, None] + r3] = xi_v[w]
-            for i in np.flatnonzero(mo >= 0):
-                # the field shares the keyframe's group (SE_3(3)): M = Exp(xi_th) M0 + Jl xi_M
-                Mk = cur.atVector(gtsam.symbol("m", frames[i]))
-                M0 = ref.atVector(gtsam.symbol("m", frames[i]))
-                d[mo[i]:mo[i] + 3] = Ji[i] @ (Mk - R_E[i] @ M0)
+            rows, cols = xo[:, None, None] + r3[:, None], xo[:, None, None] + r3[None, :]
+            R0TR = R0T @ R
+            d[xo[:, None] + r3] = np.einsum("nij,nj->ni", R0T, phi)
+            xi_p = np.einsum("nij,nj->ni", Ji, p - np.einsum("nij,nj->ni", R_E, p0))
+            d[xo[:, None] + 3 + r3] = np.einsum("nij,nj->ni", R0T, xi_p - _cross_rows(p0, phi))
+            K[rows, cols] = R0TR
+            K[rows + 3, cols] = R0T @ SO3.hat_batch(p - p0) @ R
+            K[rows + 3, cols + 3] = R0TR
+            # the velocity and the field share the keyframe's group (SE_2(3), SE_3(3)): a world
+            # vector a, a = Exp(xi_theta) a_0 + Jl xi_a
+            for off, a, a0 in ((vo, v, v0), (mo, M, M0)):
+                w = np.flatnonzero(off >= 0)
+                if not len(w):
+                    continue
+                xi_a = np.einsum("nij,nj->ni", Ji[w], a[w] - np.einsum("nij,nj->ni", R_E[w], a0[w]))
+                d[off[w][:, None] + r3] = xi_a - _cross_rows(a0[w], phi[w])
+                ar = off[w][:, None, None] + r3[:, None]
+                K[ar, xo[w][:, None, None] + r3[None, :]] = SO3.hat_batch(a[w] - a0[w]) @ R[w]
+                K[ar, off[w][:, None, None] + r3[None, :]] = np.eye(3)
         for key, off in zip(bkeys, bo):
             d[off:off + 6] = gtsam_local(key, ref, cur)
-        return d, self._jacobian(keys, cur, R, p, v)
-
-    def _ref_arrays(self, keys, ref):
-        """The reference keyframes' (R, p, v), read once per prior."""
-        _, frames, _, vo, _, _, _ = self._layout(keys)
-        return self._per_reference(ref, keys, lambda: _frame_arrays(
-            ref, [gtsam.symbol("x", k) for k in frames], [gtsam.symbol("v", k) for k in frames], vo >= 0))
-
-    def reference_jacobian(self, keys, ref):
-        R = p = v = None
-        if self._layout(keys)[1]:
-            R, p, v = self._ref_arrays(keys, ref)      # also what local() will read of this prior
-        return self._jacobian(keys, ref, R, p, v)
-
-    def _jacobian(self, keys, cur, R, p, v):
-        """M(X) at the keyframes' current (R, p, v): block diagonal, the identity on the biases."""
-        dim, frames, xo, vo, _, bo, mo = self._layout(keys)
-        J = np.zeros((dim, dim))
-        if frames:
-            r3 = np.arange(3)
-            # M(X): rows (xi_theta, xi_p) on (omega, rho); rows xi_v on (omega, dv)
-            rows, cols = xo[:, None, None] + r3[:, None], xo[:, None, None] + r3[None, :]
-            J[rows, cols] = R
-            J[rows + 3, cols] = SO3.hat_batch(p) @ R
-            J[rows + 3, cols + 3] = R
-            has_v = vo >= 0
-            if has_v.any():
-                w = np.flatnonzero(has_v)
-                vr = vo[w][:, None, None] + r3[:, None]
-                J[vr, xo[w][:, None, None] + r3[None, :]] = SO3.hat_batch(v[w]) @ R[w]
-                J[vr, vo[w][:, None, None] + r3[None, :]] = np.eye(3)
-            for i in np.flatnonzero(mo >= 0):
-                Mk = cur.atVector(gtsam.symbol("m", frames[i]))
-                o = mo[i]
-                J[o:o + 3, xo[i]:xo[i] + 3] = SO3.hat(Mk) @ R[i]
-                J[o:o + 3, o:o + 3] = np.eye(3)
-        for off in bo:
-            J[off:off + 6, off:off + 6] = np.eye(6)
-        return J
+            K[off:off + 6, off:off + 6] = np.eye(6)
+        return d, K
 
     def congruence(self, keys, J, H):
-        """J^T H J block by block (J is block diagonal: two dense 200 x 200 products cost 0.7 ms)."""
-        blocks = self._blocks(keys)
-        if blocks is None:
+        """J^T H J from J's diagonal blocks (two dense 200 x 200 products cost 0.7 ms): a batched
+        product per block size, for each side."""
+        groups = self._layout(keys)[7]
+        if groups is None:
             return J.T @ H @ J
+        blocks = [J[idx[:, :, None], idx[:, None, :]] for idx in groups]     # (n_blocks, s, s)
         Y = H.copy()
-        for sl in blocks:
-            Y[:, sl] = H[:, sl] @ J[sl, sl]
+        for idx, Jb in zip(groups, blocks):
+            Y[:, idx] = np.matmul(H[:, idx].transpose(1, 0, 2), Jb).transpose(1, 0, 2)
         Z = Y.copy()
-        for sl in blocks:
-            Z[sl, :] = J[sl, sl].T @ Y[sl, :]
+        for idx, Jb in zip(groups, blocks):
+            Z[idx, :] = np.matmul(Jb.transpose(0, 2, 1), Y[idx, :])
         return Z
 
-    def _blocks(self, keys):
-        """Slices of J's non-identity diagonal blocks (X, or X then V, per keyframe); None if J is not
-        block diagonal in the key order (a field M, or V apart from its X)."""
-        dim, frames, xo, vo, _, _, mo = self._layout(keys)
-        if (mo >= 0).any() or np.any((vo >= 0) & (vo != xo + 6)):
-            return None
-        return [slice(int(o), int(o) + (9 if v >= 0 else 6)) for o, v in zip(xo, vo)]
 
-    def inverse(self, keys, J):
-        """Block by block: one (X, V) block per keyframe, the identity on the biases."""
-        dim, frames, xo, vo, _, bo, mo = self._layout(keys)
-        if (mo >= 0).any():
-            return np.linalg.inv(J)
-        Ji = np.zeros_like(J)
-        for size in (6, 9):
-            sel = np.flatnonzero((vo >= 0) == (size == 9))
-            if not len(sel):
-                continue
-            idx = xo[sel][:, None] + np.arange(size)          # X then V, adjacent in the key order
-            if size == 9 and not np.all(vo[sel] == xo[sel] + 6):
-                return np.linalg.inv(J)
-            blocks = J[idx[:, :, None], idx[:, None, :]]
-            Ji[idx[:, :, None], idx[:, None, :]] = np.linalg.inv(blocks)
-        for off in bo:
-            Ji[off:off + 6, off:off + 6] = np.eye(6)
-        return Ji
+def _frame_arrays(values, frames, has_v, has_m):
+    """(R (n, 3, 3), p, v, M (n, 3)) of the keyframes ``frames`` (zeros where there is no V or M)."""
+    T = [values.atPose3(gtsam.symbol("x", k)) for k in frames]
+    R = np.array([t.rotation().matrix() for t in T])
+    p = np.array([t.translation() for t in T])
+    v = np.array([values.atVector(gtsam.symbol("v", k)) if h else np.zeros(3) for k, h in zip(frames, has_v)])
+    M = np.array([values.atVector(gtsam.symbol("m", k)) if h else np.zeros(3) for k, h in zip(frames, has_m)])
+    return R, p, v, M
 
-    def initial_transform(self, R0, p0, v0):
-        return world_error_to_invariant(p0, v0)
 
-    def nullspace(self, keys, values):
-        rows = []
-        for key in keys:
-            kind, _ = _kind(key)
-            n = np.zeros((key_dim(key), 4))
-            if kind == "x":
-                n[0:3, 3] = UP_G
-                n[3:6, 0:3] = np.eye(3)
-            rows.append(n)
-        return np.vstack(rows)
+def _block_groups(xo, vo, mo):
+    """Index arrays (n_blocks, size) of K's non-identity diagonal blocks, one per size (X alone: 6,
+    X then V: 9); None if K is not block diagonal in the key order (a field M, or V apart from X)."""
+    if (mo >= 0).any() or np.any((vo >= 0) & (vo != xo + 6)):
+        return None
+    out = []
+    for size in (6, 9):
+        sel = np.flatnonzero((vo >= 0) == (size == 9))
+        if len(sel):
+            out.append(xo[sel][:, None] + np.arange(size))
+    return out
 
 
 def initial_information(mode, initial, keys, ref, nullspace_free=False):

@@ -105,7 +105,7 @@ class Layout:
             self.ranges[k] = np.arange(o, o + key_dim(k))
             o += key_dim(k)
         self.dim = o
-        self._idx = {}
+        self._idx, self._flat = {}, {}
 
     @classmethod
     def of(cls, keys):
@@ -131,13 +131,22 @@ class Layout:
         return out
 
     def add(self, H, g, keys, Hs, gs):
-        """H[keys, keys] += Hs and g[keys] += gs (a slice, not a gather, where the keys are one run)."""
+        """H[keys, keys] += Hs and g[keys] += gs (a slice where the keys are one run, else a scatter
+        through H's flat indices, 5x faster than np.ix_; reshape(-1) is a view only of a contiguous H)."""
         i, run = self._index(keys)
         if run is not None:
             H[run, run] += Hs
             g[run] += gs
         else:
-            H[np.ix_(i, i)] += Hs
+            flat = self._flat.get(tuple(keys))
+            if flat is None:
+                flat = self._flat[tuple(keys)] = (i[:, None] * self.dim + i[None, :]).ravel()
+            if H.flags.c_contiguous:
+                H.reshape(-1)[flat] += Hs.ravel()
+            elif H.flags.f_contiguous:                # gtsam's (column-major) arrays: through H^T
+                H.T.reshape(-1)[flat] += Hs.T.ravel()
+            else:
+                H[np.ix_(i, i)] += Hs
             g[i] += gs
 
 
@@ -551,24 +560,20 @@ class FixedLagSmoother:
         self._record_smoothed(k)
         cur, _ = self._points()
         if at is None and self.mode.freeze_linearization and self.truth is None:
-            # FEJ: the prior at the first estimates, the system at the estimate
+            # FEJ: the prior at the first estimates, the system at the estimate (J = I)
             for key in rest:
                 if not self.lin.exists(key):
                     copy_key(self.lin, self.values, key)
             _, lin = self._points()
             ref = gtsam.Values(lin)
-            d, J = self.mode.local(rest, ref, cur)
-        else:
-            # the point this system was linearized at, where the prior is exact (d = 0): the last
-            # step's snapshot, or a copy of the estimate (it changes in place; extra keys are unused)
-            ref = at if at is not None else gtsam.Values(cur)
-            d, J = np.zeros(Layout.of(rest).dim), self.mode.reference_jacobian(rest, ref)
-        if self.mode.identity_jacobian:
+            d, _ = self.mode.local(rest, ref, cur)
             Hp, gp = Hn, gn - Hn @ d
         else:
-            Ji = self.mode.inverse(rest, J)
-            Hp = self.mode.congruence(rest, Ji, Hn)
-            gp = Ji.T @ gn - Hp @ d
+            # the point this system was linearized at, where the prior is exact (d = 0, J = I in every
+            # mode): the last step's snapshot, or a copy of the estimate (it changes in place; extra
+            # keys are unused)
+            ref = at if at is not None else gtsam.Values(cur)
+            Hp, gp = Hn, gn
         self.prior = Prior(rest, 0.5 * (Hp + Hp.T), gp, ref)
         if self.history is None:
             self.tracks.forget(absorbed)
@@ -620,11 +625,19 @@ class FixedLagSmoother:
                 self._cov_factor = (H, scipy.linalg.cho_factor(sc[:, None] * H * sc[None, :]), sc)
             except np.linalg.LinAlgError:
                 return np.full((len(i), len(i)), np.nan)
-        _, fac, sc = self._cov_factor
+        _, (c, lower), sc = self._cov_factor
         # H^-1 = S (S H S)^-1 S with the Jacobi scaling S of the solve
+        t = int(i.min())
+        if not lower and lay.dim - t <= 4 * len(i):
+            # keys at the end of the order (the newest keyframe): with S H S = U^T U, U upper, the
+            # trailing block of (S H S)^-1 is U_tt^-1 U_tt^-T, U_tt U's own trailing block
+            Ui = scipy.linalg.solve_triangular(c[t:, t:], np.eye(lay.dim - t), lower=False, check_finite=False)
+            Ui *= sc[t:, None]
+            j = i - t
+            return Ui[j] @ Ui[j].T
         rhs = np.zeros((lay.dim, len(i)))
         rhs[i, np.arange(len(i))] = sc[i]
-        return (sc[:, None] * scipy.linalg.cho_solve(fac, rhs))[i]
+        return (sc[:, None] * scipy.linalg.cho_solve((c, lower), rhs))[i]
 
     def pose_covariance(self, k):
         """Marginal covariance of X(k) in the file's world (theta, dp) convention."""

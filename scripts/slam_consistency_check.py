@@ -1,0 +1,196 @@
+"""Where the EKF with SLAM features loses position consistency on the slow simulated paths.
+
+With 40 SLAM features (``slam_features=40``) the consistent variants keep the
+orientation NEES in the band everywhere, but on ``circle``, ``sine3d`` and
+``figure8`` the position NEES is 12-28 (realistic suite), while ``ekf:ideal``,
+every Jacobian at the truth, stays consistent.  This script measures where the
+overconfidence enters, per method and averaged over runs:
+
+* ``pos NEES``: the IMU position's NEES at every frame (3 DoF, consistent = 3);
+* ``init early`` / ``init later``: a SLAM feature's NEES (3 DoF, world error)
+  right after its delayed initialization, for features initialized in the
+  first ``--early-s`` seconds and afterwards, with the IMU position NEES at
+  those later initializations;
+* ``life``: each SLAM feature's NEES at every frame that updates it, and
+  split along the camera's ray (depth, 1 DoF) and across it (2 DoF);
+* ``e_d/d``, ``s_d/d``: the rms relative depth error and the filter's median
+  relative depth sigma; ``common``: the share of the relative depth errors'
+  mean square that lies in their mean over the features of one frame.  Near 1
+  the map's depths are off by one factor: a scale error.
+
+The feature NEES needs the feature's error in world coordinates, so it is
+reported for the variants with additive world features (std, fej, ideal, oc,
+dri_naive, dri_fej, dli_*); the others show the position NEES only.
+
+    python scripts/slam_consistency_check.py --runs 4 --duration 60 --jobs 2
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import vins_graph._threads  # noqa: E402,F401  (one BLAS thread per process)
+
+METHODS = ("ekf:ideal", "ekf:fej", "ekf:dri_fej", "ekf:ri")
+
+
+def one_run(seed, duration, methods, trajectory, slam_features):
+    import numpy as np
+    from vins_graph.ekf.filter import MsckfFilter, Truth
+    from vins_graph.ekf.slam import SlamMap
+    from vins_graph.ekf.update import camera_poses
+    from vins_graph.ekf.variants import VARIANTS
+    from vins_graph.estimators import RunConfig, resolve_initial
+    from vins_graph.sim import SimConfig, simulate
+
+    ds = simulate(SimConfig(trajectory=trajectory, duration=duration, seed=seed, pixel_noise_px=1.0,
+                            max_features=100))
+    gt = ds.groundtruth
+    out = {}
+    for m in methods:
+        log = {"pos": [], "init": [], "life": []}
+
+        class RecordingSlam(SlamMap):
+            def _feature_nees(self, j):
+                ft, c = self.features[j], self.cols(j)
+                e = truth.landmarks([ft.id])[0] - ft.p
+                return float(e @ np.linalg.solve(self.f.P[np.ix_(c, c)], e))
+
+            def _initialize_one(self, fid, obs_list):
+                ok = super()._initialize_one(fid, obs_list)
+                if ok and world:
+                    log["init"].append((self.f.t, self._feature_nees(len(self.features) - 1), pos_nees(self.f)))
+                return ok
+
+            def update(self, seen):
+                if world:
+                    c = self.f.clones[-1]
+                    o = camera_poses(c.R[None], c.p[None], self.f.calib.T_IC)[1][0]      # the camera's centre
+                    for j, ft in enumerate(self.features):
+                        if ft.id not in seen:
+                            continue
+                        cols, e = self.cols(j), truth.landmarks([ft.id])[0] - ft.p
+                        P = self.f.P[np.ix_(cols, cols)]
+                        u = ft.p - o
+                        d = np.linalg.norm(u)
+                        u /= d
+                        B = np.linalg.svd(np.eye(3) - np.outer(u, u))[0][:, :2]         # across the ray
+                        el = B.T @ e
+                        log["life"].append((self.f.t, float(e @ np.linalg.solve(P, e)),
+                                            float((u @ e) ** 2 / (u @ P @ u)),
+                                            float(el @ np.linalg.solve(B.T @ P @ B, el)),
+                                            float(u @ e / d), float(np.sqrt(u @ P @ u) / d)))
+                return super().update(seen)
+
+        class Recording(MsckfFilter):
+            def __init__(self, *a, **k):
+                super().__init__(*a, **k)
+                self.slam.__class__ = RecordingSlam
+
+            def step(self, t, ids, uv):
+                super().step(t, ids, uv)
+                log["pos"].append(pos_nees(self))
+
+        def pos_nees(f):
+            e = gt.at([f.t]).p_GI[0] - f.p
+            return float(e @ np.linalg.solve(f.pose_covariance()[3:6, 3:6], e))
+
+        variant = VARIANTS[m.split(":")[1]]()
+        world = variant.feature_coords.name == "world"
+        config = RunConfig(init="draw", options={"slam_features": slam_features}, seed=seed)
+        config.initial = resolve_initial(ds, config)
+        truth = Truth(ds, config.initial.t, None)
+        Recording(ds, config, variant).run()
+        out[m] = log
+    return seed, out
+
+
+def summarize(results, methods, early_s):
+    import numpy as np
+
+    def mean(a):
+        return float(np.mean(a)) if len(a) else float("nan")
+
+    rows = {}
+    for m in methods:
+        n = min(len(r[m]["pos"]) for r in results)
+        pos = np.mean([r[m]["pos"][:n] for r in results], axis=0)     # run-averaged, then over time
+        init = [x for r in results for x in r[m]["init"]]
+        early = [x[1] for x in init if x[0] < early_s]
+        later = [x for x in init if x[0] >= early_s]
+        life = np.array([x for r in results for x in r[m]["life"]]).reshape(-1, 6)
+        # the relative depth errors' mean over the features updated in one frame: a common
+        # part is a scale error of the map (and the trajectory) about the camera
+        frames = {}
+        for i, r in enumerate(results):
+            for x in r[m]["life"]:
+                frames.setdefault((i, x[0]), []).append(x[4])
+        common = [np.mean(v) for v in frames.values() if len(v) >= 5]
+        rows[m] = {"pos_nees": mean(pos), "init_early": mean(early), "init_later": mean([x[1] for x in later]),
+                   "pos_at_later_inits": mean([x[2] for x in later]), "n_init": len(init),
+                   "life": mean(life[:, 1]), "life_depth": mean(life[:, 2]), "life_lateral": mean(life[:, 3]),
+                   "depth_err_rms": float(np.sqrt(np.mean(life[:, 4] ** 2))) if len(life) else float("nan"),
+                   "depth_sigma_median": float(np.median(life[:, 5])) if len(life) else float("nan"),
+                   "common_share": float(np.mean(np.square(common)) / np.mean(life[:, 4] ** 2))
+                   if common else float("nan")}
+    return rows
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--runs", type=int, default=4)
+    p.add_argument("--duration", type=float, default=60.0, help="seconds of simulated trajectory per run")
+    p.add_argument("--trajectory", default="circle")
+    p.add_argument("--slam-features", type=int, default=40, help="SLAM features in the state (default 40)")
+    p.add_argument("--early-s", type=float, default=2.0,
+                   help="initializations before this time count as early (default 2 s: the first fill)")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes")
+    p.add_argument("--methods", default=",".join(METHODS))
+    p.add_argument("--seed0", type=int, default=1000, help="seeds are seed0 .. seed0+runs-1")
+    p.add_argument("--out", help="write the summary as JSON")
+    args = p.parse_args(argv)
+    from vins_graph.ekf.variants import VARIANTS
+    known = sorted(f"ekf:{v}" for v in VARIANTS)
+    methods = [m for m in args.methods.split(",") if m]
+    bad = [m for m in methods if m not in known]
+    if bad:
+        p.error(f"unknown method(s) {', '.join(bad)}; known: {', '.join(known)}")
+    if args.slam_features < 1:
+        p.error("--slam-features must be at least 1")
+    seeds = list(range(args.seed0, args.seed0 + args.runs))
+    jobs = (seeds, [args.duration] * args.runs, [methods] * args.runs, [args.trajectory] * args.runs,
+            [args.slam_features] * args.runs)
+    if args.jobs > 1:
+        with ProcessPoolExecutor(args.jobs) as ex:
+            results = dict(ex.map(one_run, *jobs))
+    else:
+        results = dict(map(one_run, *jobs))
+    summary = summarize([results[s] for s in seeds], methods, args.early_s)
+    print(f"{args.runs} runs, {args.duration:g} s {args.trajectory}, 1 px, {args.slam_features} SLAM features; "
+          f"NEES (3 DoF, consistent = 3)")
+    print(f"{'method':16s} {'pos NEES':>9s} {'init early':>11s} {'init later':>11s} {'pos then':>9s} "
+          f"{'life':>7s} {'depth':>7s} {'across':>7s} {'e_d/d':>7s} {'s_d/d':>7s} {'common':>7s} {'inits':>6s}")
+    for m, r in summary.items():
+        if r["n_init"]:
+            print(f"{m:16s} {r['pos_nees']:9.2f} {r['init_early']:11.2f} {r['init_later']:11.2f} "
+                  f"{r['pos_at_later_inits']:9.2f} {r['life']:7.2f} {r['life_depth']:7.2f} {r['life_lateral']:7.2f} "
+                  f"{r['depth_err_rms']:7.4f} {r['depth_sigma_median']:7.4f} {r['common_share']:7.2f} "
+                  f"{r['n_init']:6d}")
+        else:                     # features not in world coordinates: the position NEES only
+            print(f"{m:16s} {r['pos_nees']:9.2f}" + "".join(f" {'-':>{w}s}" for w in (11, 11, 9, 7, 7, 7, 7, 7, 7, 6)))
+    print("life: feature NEES at its updates (3 DoF), split along the ray (depth, 1 DoF) and across it (2 DoF); "
+          "e_d/d: rms relative depth error, s_d/d: the filter's median relative depth sigma; common: share of "
+          "the relative depth errors' mean square in their per-frame mean over the features (1: a pure scale "
+          "error)")
+    if args.out:
+        from vins_graph.io import write_json
+        write_json(args.out, {"args": vars(args), "summary": summary})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
