@@ -8,8 +8,8 @@ prints the real-time factor, the mean wall time per keyframe (build /
 optimize / marginalize) and the ratios against gtsam:batch and gtsam:isam2.
 ``--profile METHOD`` adds a cProfile summary of that method's run.
 ``--repeat N`` runs every method N times, interleaved, and takes the ratios
-from each method's median (the time of one run varies by 10-30 % on a shared
-machine).
+from each method's best run (as timeit does: the time of one run varies by
+10-50 % on a shared machine, and a busy spell only ever adds time).
 
     python scripts/bench_smoother.py --duration 60
     python scripts/bench_smoother.py --data euroc --repeat 3
@@ -77,7 +77,7 @@ def main(argv=None):
     ap.add_argument("--profile-sort", default="tottime", help="cProfile sort key (tottime, cumtime)")
     ap.add_argument("--profile-lines", type=int, default=15, help="lines of the profile to print")
     ap.add_argument("--repeat", type=int, default=1,
-                    help="runs of every method, interleaved; the ratios use each method's median (default 1)")
+                    help="runs of every method, interleaved; the ratios use each method's best run (default 1)")
     ap.add_argument("--data", choices=("circle", "euroc"), default="circle",
                     help="the simulated circle (seed 1), or the built-in 30 s of EuRoC V1_01_easy from its "
                          "static initialization at 5 s, where gtsam:isam2 runs (it stops on the circle)")
@@ -104,10 +104,14 @@ def main(argv=None):
                          label=m if args.repeat == 1 else f"{m} [{rep + 1}/{args.repeat}]")
             if ms is not None:
                 per_kf.setdefault(m, []).append(ms)
-    per_kf = {m: float(np.median(v)) for m, v in per_kf.items()}
+    runs = per_kf
+    # the least disturbed run of each method (as timeit does): a busy spell of a shared machine only
+    # ever adds time
+    per_kf = {m: float(np.min(v)) for m, v in runs.items()}
     if args.repeat > 1:
-        for m, v in per_kf.items():
-            print(f"{m:20s} median per keyframe {v:7.2f} ms over {args.repeat} runs")
+        for m, v in runs.items():
+            print(f"{m:20s} best per keyframe {min(v):7.2f} ms, median {np.median(v):7.2f} ms over "
+                  f"{len(v)} runs")
     for base in ("gtsam:batch", "gtsam:isam2"):
         if base in per_kf:
             for m, v in per_kf.items():

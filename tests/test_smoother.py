@@ -444,3 +444,15 @@ def test_marginals_equal_the_inverse_of_the_last_hessian(short, mode):
         # two inverses of one system agree to its scaled condition number times eps (2e8 here)
         tol = 100 * np.linalg.cond(s[:, None] * sm.last_H * s[None, :]) * np.finfo(float).eps
         assert (np.abs(sm.joint_marginal(sel) - ref) / np.outer(sd, sd)).max() < tol, sel
+
+
+def test_key_letters_and_indices_from_the_key_bits():
+    """key_kind / key_dim and the prior modes' (letter, index) read a key's bits as gtsam.Symbol does."""
+    from vins_graph.smoother.modes import _kind
+    from vins_graph.smoother.problem import DIMS, key_dim, key_kind
+    for letter in DIMS:
+        for index in (0, 7, 123456, 2 ** 40 + 3):
+            key = gtsam.symbol(letter, index)
+            s = gtsam.Symbol(key)
+            assert key_kind(key) == chr(s.chr()) == letter and key_dim(key) == DIMS[letter]
+            assert _kind(key) == (letter, s.index())

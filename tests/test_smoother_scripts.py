@@ -17,17 +17,20 @@ def test_bench_smoother_prints_consistent_timings_and_ratios(capsys):
     assert abs(ratio - per_kf["smoother:std"] / per_kf["gtsam:batch"]) < 0.01, (ratio, per_kf)
 
 
-def test_bench_smoother_repeats_interleaved_and_takes_medians(capsys):
+def test_bench_smoother_repeats_interleaved_and_takes_the_best_runs(capsys):
     assert _load("bench_smoother").main(["--duration", "0.6", "--lag", "3", "--repeat", "3",
                                          "--methods", "smoother:std,gtsam:batch"]) == 0
     out = capsys.readouterr().out
     runs = re.findall(r"^(\S+) \[(\d)/3\]\s+RTF\s+[\d.]+x\s+per keyframe\s+([\d.]+) ms", out, re.M)
     assert [(m, int(r)) for m, r, _ in runs] == [(m, r) for r in (1, 2, 3) for m in ("smoother:std", "gtsam:batch")]
-    med = {m: float(v) for m, v in re.findall(r"^(\S+)\s+median per keyframe\s+([\d.]+) ms over 3 runs", out, re.M)}
-    for m in med:
-        assert abs(med[m] - np.median([float(ms) for mm, _, ms in runs if mm == m])) < 0.01, (m, out)
+    best = {m: (float(b), float(md)) for m, b, md in
+            re.findall(r"^(\S+)\s+best per keyframe\s+([\d.]+) ms, median\s+([\d.]+) ms over 3 runs", out, re.M)}
+    assert set(best) == {"smoother:std", "gtsam:batch"}, out
+    for m, (b, md) in best.items():
+        times = [float(ms) for mm, _, ms in runs if mm == m]
+        assert abs(b - min(times)) < 0.01 and abs(md - np.median(times)) < 0.01, (m, out)
     ratio = float(re.search(r"smoother:std / gtsam:batch: ([\d.]+)", out).group(1))
-    assert abs(ratio - med["smoother:std"] / med["gtsam:batch"]) < 0.01, (ratio, med)
+    assert abs(ratio - best["smoother:std"][0] / best["gtsam:batch"][0]) < 0.01, (ratio, best)
 
 
 def test_smoother_consistency_numbers(tmp_path):

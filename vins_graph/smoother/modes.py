@@ -28,7 +28,9 @@ One smoother, five strategies (chosen by name):
                ``xi = Log(X X_ref^-1)`` of each keyframe (biases additive) with
                Jacobian ``M(X)`` (:mod:`factors.invariant_prior`), so its
                unobservable directions are the same at every estimate; the
-               other factors are relinearized at the current estimate.  With the
+               other factors are relinearized at the current estimate.  The
+               prior keeps xi seen from its reference, ``e = M(X_ref)^-1 xi``
+               (see :class:`InvariantMode`).  With the
                magnetometer the keyframe's field M joins the group (SE_3(3)):
                ``xi_M = Jl^-1 (M - R R_ref^T M_ref)``, so yaw stays ``(g, 0, ...)``.
 
@@ -57,8 +59,11 @@ def _cross_rows(a, b):
 
 
 def _kind(key):
-    s = gtsam.Symbol(key)
-    return chr(s.chr()), s.index()
+    """(letter, index) of a symbol key: GTSAM's top 8 bits and the other 56."""
+    return chr(key >> 56), key & _INDEX_MASK
+
+
+_INDEX_MASK = (1 << 56) - 1
 
 
 def gtsam_local(key, ref, cur):
@@ -315,13 +320,27 @@ class InvariantMode(PriorMode):
 
 
 def _frame_arrays(values, frames, has_v, has_m):
-    """(R (n, 3, 3), p, v, M (n, 3)) of the keyframes ``frames`` (zeros where there is no V or M)."""
-    T = [values.atPose3(gtsam.symbol("x", k)) for k in frames]
-    R = np.array([t.rotation().matrix() for t in T])
-    p = np.array([t.translation() for t in T])
-    v = np.array([values.atVector(gtsam.symbol("v", k)) if h else np.zeros(3) for k, h in zip(frames, has_v)])
-    M = np.array([values.atVector(gtsam.symbol("m", k)) if h else np.zeros(3) for k, h in zip(frames, has_m)])
-    return R, p, v, M
+    """(R (n, 3, 3), p, v, M (n, 3)) of the keyframes ``frames`` (zeros where there is no V or M).
+
+    Read in one call per kind (gtsam.utilities' extractors, rows in key order) instead of a
+    Python call per variable.
+    """
+    keys = np.asarray(values.keys(), dtype=np.int64)
+    letter = keys >> 56
+
+    def rows(c, ks):
+        sel = keys[letter == ord(c)]
+        return np.searchsorted(sel, [gtsam.symbol(c, k) for k in ks])
+
+    A = gtsam.utilities.extractPose3(values)[rows("x", frames)]
+    out = [A[:, :9].reshape(-1, 3, 3), A[:, 9:12].copy()]
+    for c, has in (("v", has_v), ("m", has_m)):
+        a = np.zeros((len(frames), 3))
+        w = np.flatnonzero(has)
+        if len(w):
+            a[w] = gtsam.utilities.extractVectors(values, c)[rows(c, [frames[i] for i in w])]
+        out.append(a)
+    return tuple(out)
 
 
 def _block_groups(xo, vo, mo):

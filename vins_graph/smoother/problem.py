@@ -12,7 +12,6 @@ counted twice.
 """
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass, field
 
 import gtsam
@@ -27,14 +26,13 @@ from ..zupt import ZuptOptions
 DIMS = {"x": 6, "v": 3, "b": 6, "m": 3}
 
 
-@functools.lru_cache(maxsize=None)
 def key_dim(key):
-    return DIMS[chr(gtsam.Symbol(key).chr())]
+    return DIMS[key_kind(key)]
 
 
-@functools.lru_cache(maxsize=None)
 def key_kind(key):
-    return chr(gtsam.Symbol(key).chr())
+    """The symbol's letter: GTSAM keeps it in a key's top 8 bits (gtsam.Symbol costs 1 us a call)."""
+    return chr(key >> 56)
 
 
 def keyframe_keys(k):
