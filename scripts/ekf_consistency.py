@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -89,11 +88,8 @@ def main(argv=None):
     jobs = (seeds, [args.duration] * args.runs, [variants] * args.runs, [args.pixel_noise_px] * args.runs,
             [args.init_yaw_sigma_deg] * args.runs, [args.trajectory] * args.runs, [options] * args.runs,
             [sim_options] * args.runs)
-    if args.jobs > 1:
-        with ProcessPoolExecutor(args.jobs) as ex:
-            results = dict(ex.map(one_run, *jobs))
-    else:
-        results = dict(map(one_run, *jobs))
+    from vins_graph.study.reproduce import map_jobs
+    results = dict(map_jobs(one_run, list(zip(*jobs)), args.jobs))
     ordered = [results[s] for s in seeds]
     summary = summarize(ordered, variants)
     settings = "".join(f", {k}={v}" for k, v in {**sim_options, **options}.items())

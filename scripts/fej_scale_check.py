@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -177,11 +176,8 @@ def main(argv=None):
     seeds = list(range(args.seed0, args.seed0 + args.runs))
     jobs = (seeds, [args.duration] * args.runs, [methods] * args.runs, [args.trajectory] * args.runs,
             [args.lag] * args.runs)
-    if args.jobs > 1:
-        with ProcessPoolExecutor(args.jobs) as ex:
-            results = dict(ex.map(one_run, *jobs))
-    else:
-        results = dict(map(one_run, *jobs))
+    from vins_graph.study.reproduce import map_jobs
+    results = dict(map_jobs(one_run, list(zip(*jobs)), args.jobs))
     summary = summarize([results[s] for s in seeds], methods)
     from scipy.stats import chi2
     lo, hi = chi2.ppf([0.025, 0.975], args.runs) / args.runs
