@@ -6,7 +6,8 @@ frame) or, with ``--data euroc``, EuRoC V1_01_easy, at the estimators'
 default lag (``--lag N`` keyframes to change it), and
 prints the real-time factor, the mean wall time per keyframe (build /
 optimize / marginalize) and the ratios against gtsam:batch and gtsam:isam2.
-``--profile METHOD`` adds a cProfile summary of that method's run.
+``--profile METHOD`` adds a cProfile summary of that method's (first) run,
+which with ``--repeat`` is left out of its statistics.
 ``--repeat N`` runs every method N times, interleaved, and takes the ratios
 from each method's best run (as timeit does: the time of one run varies by
 10-50 % on a shared machine, and a busy spell only ever adds time).
@@ -100,16 +101,20 @@ def main(argv=None):
         for m in methods:
             if rep and m not in per_kf:
                 continue                 # failed the first time
-            ms = run_one(m, ds, init, args, profile=m == args.profile and rep == 0,
+            profiled = m == args.profile and rep == 0
+            ms = run_one(m, ds, init, args, profile=profiled,
                          label=m if args.repeat == 1 else f"{m} [{rep + 1}/{args.repeat}]")
-            if ms is not None:
-                per_kf.setdefault(m, []).append(ms)
+            if ms is None:
+                continue
+            per_kf.setdefault(m, [])
+            if not (profiled and args.repeat > 1):      # the profiler's overhead stays out of the statistics
+                per_kf[m].append(ms)
     runs = per_kf
     # the least disturbed run of each method (as timeit does): a busy spell of a shared machine only
     # ever adds time
-    per_kf = {m: float(np.min(v)) for m, v in runs.items()}
+    per_kf = {m: float(np.min(v)) for m, v in runs.items() if v}
     if args.repeat > 1:
-        for m, v in runs.items():
+        for m, v in ((m, v) for m, v in runs.items() if v):
             print(f"{m:20s} best per keyframe {min(v):7.2f} ms, median {np.median(v):7.2f} ms over "
                   f"{len(v)} runs")
     for base in ("gtsam:batch", "gtsam:isam2"):

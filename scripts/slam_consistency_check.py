@@ -128,14 +128,14 @@ def summarize(results, methods, early_s):
         for i, r in enumerate(results):
             for x in r[m]["life"]:
                 frames.setdefault((i, x[0]), []).append(x[4])
-        common = [np.mean(v) for v in frames.values() if len(v) >= 5]
+        frames = [np.array(v) for v in frames.values() if len(v) >= 5]      # both sums over these rows
         rows[m] = {"pos_nees": mean(pos), "init_early": mean(early), "init_later": mean([x[1] for x in later]),
                    "pos_at_later_inits": mean([x[2] for x in later]), "n_init": len(init),
                    "life": mean(life[:, 1]), "life_depth": mean(life[:, 2]), "life_lateral": mean(life[:, 3]),
                    "depth_err_rms": float(np.sqrt(np.mean(life[:, 4] ** 2))) if len(life) else float("nan"),
                    "depth_sigma_median": float(np.median(life[:, 5])) if len(life) else float("nan"),
-                   "common_share": float(np.mean(np.square(common)) / np.mean(life[:, 4] ** 2))
-                   if common else float("nan")}
+                   "common_share": float(sum(len(v) * v.mean() ** 2 for v in frames) /
+                                         sum((v ** 2).sum() for v in frames)) if frames else float("nan")}
     return rows
 
 

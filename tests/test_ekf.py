@@ -549,6 +549,8 @@ def test_slam_consistency_check_numbers(tmp_path, capsys):
         ev = evaluate(est, Estimate.from_groundtruth(ds.groundtruth), align="none")
         assert abs(np.mean(logs[m]["pos"]) - ev.nees_pos) < 1e-6 * ev.nees_pos, (m, ev.nees_pos)
     init = np.array([x[1] for x in logs["ekf:ideal"]["init"]])
+    # the features started in one frame share its pose error, so their mean NEES spreads more than
+    # chi-square(3)'s over independent draws (3 s, seeds 1000-1002: 2.37, 2.88, 1.27)
     assert len(init) >= 20 and 1.0 < init.mean() < 6.0, init.mean()
     assert logs["ekf:ri"]["init"] == [] and logs["ekf:ri"]["life"] == []
     life = np.array(logs["ekf:ideal"]["life"])

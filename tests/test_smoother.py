@@ -456,3 +456,37 @@ def test_key_letters_and_indices_from_the_key_bits():
             s = gtsam.Symbol(key)
             assert key_kind(key) == chr(s.chr()) == letter and key_dim(key) == DIMS[letter]
             assert _kind(key) == (letter, s.index())
+
+
+@pytest.mark.parametrize("mode", ["std", "oc", "invariant"])
+def test_ground_truth_mode_prior_is_least_at_the_initial_estimate(short, mode):
+    """Linearized at the truth, the initial prior keeps its mean at the initial estimate x0 itself
+    (not to first order): its cost at x0 is below every nearby point's and its gradient there 0,
+    also for an initial error of 0.3 rad and 0.5 m."""
+    import dataclasses
+    from vins_graph.lie import SO3, numerical_jacobian
+    from vins_graph.smoother.problem import key_dim
+    init = _initial(short)
+    init = dataclasses.replace(init, R_GI=SO3.exp(np.array([0.05, -0.1, 0.3])) @ init.R_GI,
+                               p_GI=init.p_GI + np.array([0.5, -0.3, 0.2]), v_GI=init.v_GI + 0.2)
+    sm = FixedLagSmoother(short, init, mode, {"ground_truth_linearization": True, "lag": 3})
+    sm.add_keyframe(0, *sm.schedule[0])
+    p0 = sm.prior0
+    x0 = sm.values
+    keys = p0.keys
+
+    def plus(vals, delta):
+        vv, o = gtsam.VectorValues(), 0
+        for key in keys:
+            vv.insert(key, delta[o:o + key_dim(key)])
+            o += key_dim(key)
+        return vals.retract(vv)
+
+    cost = lambda x: np.array([sm.prior_cost(x)])                       # noqa: E731
+    n = sum(key_dim(k) for k in keys)
+    grad = numerical_jacobian(cost, x0, dim=n, plus=plus, eps=1e-7)[0]
+    scale = np.sqrt(np.diag(p0.H))                  # the prior's own scale per coordinate
+    assert np.abs(grad / scale).max() < 1e-4, np.abs(grad / scale).max()
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        assert sm.prior_cost(plus(x0, 1e-3 * rng.normal(size=n) / scale)) >= sm.prior_cost(x0)

@@ -118,7 +118,7 @@ class PriorMode:
         return self._ref_cache[2]
 
     def congruence(self, keys, J, H):
-        """J^T H J for a Jacobian (or inverse Jacobian) of :meth:`local` on ``keys``."""
+        """J^T H J for a Jacobian of :meth:`local` on ``keys``."""
         return J.T @ H @ J
 
     def first_estimate_shift(self, free, before, after):
@@ -133,7 +133,8 @@ class PriorMode:
         return world_error_to_gtsam(R0)
 
     def nullspace(self, keys, values):
-        """The four unobservable directions in this mode's prior coordinates at ``values``."""
+        """The four unobservable directions in this mode's prior coordinates, ``values`` the prior's
+        reference (in the invariant mode's e they are these at every estimate)."""
         return nullspace_gtsam(values, keys)
 
 
@@ -330,9 +331,16 @@ def _frame_arrays(values, frames, has_v, has_m):
 
     def rows(c, ks):
         sel = keys[letter == ord(c)]
-        return np.searchsorted(sel, [gtsam.symbol(c, k) for k in ks])
+        want = np.array([gtsam.symbol(c, k) for k in ks], dtype=np.int64)
+        i = np.searchsorted(sel, want)
+        if np.any(i >= len(sel)) or np.any(sel[np.minimum(i, len(sel) - 1)] != want):
+            raise KeyError(f"a prior keyframe's {c!r} variable is missing from the values")
+        return i
 
-    A = gtsam.utilities.extractPose3(values)[rows("x", frames)]
+    A = gtsam.utilities.extractPose3(values)
+    if len(A) != int((letter == ord("x")).sum()):
+        raise ValueError("the values hold a Pose3 under a letter other than 'x'")
+    A = A[rows("x", frames)]
     out = [A[:, :9].reshape(-1, 3, 3), A[:, 9:12].copy()]
     for c, has in (("v", has_v), ("m", has_m)):
         a = np.zeros((len(frames), 3))

@@ -133,6 +133,8 @@ class Layout:
     def add(self, H, g, keys, Hs, gs):
         """H[keys, keys] += Hs and g[keys] += gs (a slice where the keys are one run, else a scatter
         through H's flat indices, 5x faster than np.ix_; reshape(-1) is a view only of a contiguous H)."""
+        if H.shape != (self.dim, self.dim):
+            raise ValueError(f"layout of dimension {self.dim} given a {H.shape} matrix")
         i, run = self._index(keys)
         if run is not None:
             H[run, run] += Hs
@@ -566,6 +568,8 @@ class FixedLagSmoother:
                     copy_key(self.lin, self.values, key)
             _, lin = self._points()
             ref = gtsam.Values(lin)
+            if not self.mode.identity_jacobian:
+                raise ValueError(f"prior mode {self.mode.name} freezes the linearization but its Jacobian is not I")
             d, _ = self.mode.local(rest, ref, cur)
             Hp, gp = Hn, gn - Hn @ d
         else:
@@ -739,8 +743,9 @@ class FixedLagSmoother:
             x0 = gtsam.Values()
             for key in keys:
                 copy_key(x0, self.values, key)
-            d, _ = self.mode.local(keys, x0, self.truth)
-            g = Hp @ d
+            # the minimum of 1/2 d^T H d + g^T d, d = local(ref, x), at x0: g = -H local(ref, x0), exact
+            # in every mode (local(x0, truth) = -local(truth, x0) only holds for std's coordinates)
+            g = -Hp @ self.mode.local(keys, ref, x0)[0]
         return Prior(keys, 0.5 * (Hp + Hp.T), g, ref)
 
     def run(self):
