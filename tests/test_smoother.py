@@ -361,6 +361,19 @@ def test_invariant_local_matches_the_per_keyframe_definitions():
     assert o == len(d)
 
 
+def _retraction(keys):
+    """(values, delta) -> values (+) delta over ``keys`` stacked in order, with GTSAM's retractions."""
+    from vins_graph.smoother.problem import key_dim
+
+    def plus(vals, delta):
+        vv, o = gtsam.VectorValues(), 0
+        for key in keys:
+            vv.insert(key, delta[o:o + key_dim(key)])
+            o += key_dim(key)
+        return vals.retract(vv)
+    return plus
+
+
 def _random_values(rng, keys):
     """Random poses, velocities and biases at ``keys``."""
     vals = gtsam.Values()
@@ -382,19 +395,11 @@ def test_prior_coordinates_are_the_tangent_at_the_reference_and_congruence_is_de
     (block by block where it can be) equals numpy's."""
     from vins_graph.lie import numerical_jacobian
     from vins_graph.smoother.modes import make_mode
-    from vins_graph.smoother.problem import key_dim
     rng = np.random.default_rng(8)
     keys = [X(3), V(3), B(3), X(4), X(5), V(5), B(5)]
     ref, cur = _random_values(rng, keys), _random_values(rng, keys)
     m = make_mode(mode)
-
-    def plus(vals, delta):
-        vv, o = gtsam.VectorValues(), 0
-        for key in keys:
-            vv.insert(key, delta[o:o + key_dim(key)])
-            o += key_dim(key)
-        return vals.retract(vv)
-
+    plus = _retraction(keys)
     d0, J0 = m.local(keys, ref, ref)
     assert np.abs(d0).max() < 1e-12
     np.testing.assert_allclose(J0, np.eye(len(J0)), rtol=0, atol=1e-12)
@@ -474,14 +479,7 @@ def test_ground_truth_mode_prior_is_least_at_the_initial_estimate(short, mode):
     p0 = sm.prior0
     x0 = sm.values
     keys = p0.keys
-
-    def plus(vals, delta):
-        vv, o = gtsam.VectorValues(), 0
-        for key in keys:
-            vv.insert(key, delta[o:o + key_dim(key)])
-            o += key_dim(key)
-        return vals.retract(vv)
-
+    plus = _retraction(keys)
     cost = lambda x: np.array([sm.prior_cost(x)])                       # noqa: E731
     n = sum(key_dim(k) for k in keys)
     grad = numerical_jacobian(cost, x0, dim=n, plus=plus, eps=1e-7)[0]
