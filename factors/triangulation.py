@@ -33,6 +33,17 @@ import numpy as np
 VALID, DEGENERATE, BEHIND_CAMERA, FAR_POINT, OUTLIER = range(5)
 STATUS_NAMES = ("valid", "degenerate", "behind_camera", "far_point", "outlier")
 
+
+def status_of(result):
+    """The status code of a gtsam TriangulationResult (its five states are exclusive)."""
+    if result.valid():
+        return VALID
+    if result.degenerate():
+        return DEGENERATE
+    if result.behindCamera():
+        return BEHIND_CAMERA
+    return FAR_POINT if result.farPoint() else OUTLIER
+
 # triangulation.cpp's optimize() and LevenbergMarquardtParams' legacy defaults
 _LAMBDA0, _LAMBDA_FACTOR, _LAMBDA_MAX = 1.0, 10.0, 1e5
 _ABS_TOL, _REL_TOL, _MAX_ITER, _MIN_FIDELITY = 1.0, 1e-5, 100, 1e-3

@@ -5,17 +5,7 @@ import pytest
 
 from factors.smart_fej import triangulate_tracks
 from factors.triangulation import (BEHIND_CAMERA, DEGENERATE, FAR_POINT, OUTLIER, STATUS_NAMES, VALID,
-                                   TriangulationParams, triangulate)
-
-
-def _gtsam_status(result):
-    if result.valid():
-        return VALID
-    if result.degenerate():
-        return DEGENERATE
-    if result.behindCamera():
-        return BEHIND_CAMERA
-    return FAR_POINT if result.farPoint() else OUTLIER
+                                   TriangulationParams, status_of, triangulate)
 
 
 @pytest.fixture(scope="module", params=["circle", "sine3d"])
@@ -41,7 +31,7 @@ def test_statuses_and_points_equal_gtsams_on_perturbed_windows(window):
         P, status = triangulate_tracks(rows, vals, sm.tracks.camera, sm.tracks.triangulation)
         for i, (f, _, _) in enumerate(rows):
             ref = f.point(vals)          # gtsam triangulates: the cameras moved
-            assert status[i] == _gtsam_status(ref), (trial, i)
+            assert status[i] == status_of(ref), (trial, i)
             seen[status[i]] += 1
             if status[i] == VALID:
                 p = ref.get()
@@ -161,7 +151,7 @@ def test_random_tracks_refine_like_gtsam():
             cams.append(gtsam.PinholeCameraCal3_S2(gtsam.Pose3(gtsam.Rot3(R), c), cal))
             meas.append(z)
         ref = gtsam.triangulateSafe(cams, meas, gtsam.TriangulationParameters(1.0, True, 0.0, 0.0))
-        assert status[i] == _gtsam_status(ref), i
+        assert status[i] == status_of(ref), i
         if status[i] == VALID:
             valid += 1
             worst = max(worst, np.linalg.norm(P[i] - ref.get()) / np.linalg.norm(ref.get() - views[0][1]))

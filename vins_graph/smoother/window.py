@@ -48,7 +48,7 @@ from gtsam.symbol_shorthand import B, M, V, X
 from factors.fej import fej_jacobian
 from factors.invariant_prior import pose_tangent_to_world
 from factors.smart_fej import smart_fej_system
-from factors.triangulation import BEHIND_CAMERA, DEGENERATE, FAR_POINT, OUTLIER, VALID
+from factors.triangulation import BEHIND_CAMERA, OUTLIER, VALID, status_of
 from factors.zero_velocity import body_velocity_factor, zero_motion_factor
 from factors.invariant_prior import world_error_to_gtsam
 from vins_graph import zupt
@@ -150,17 +150,6 @@ class Layout:
             else:
                 H[np.ix_(i, i)] += Hs
             g[i] += gs
-
-
-def _status_code(result):
-    """A gtsam TriangulationResult as a :mod:`factors.triangulation` status code."""
-    if result.valid():
-        return VALID
-    if result.behindCamera():
-        return BEHIND_CAMERA
-    if result.outlier():
-        return OUTLIER
-    return FAR_POINT if result.farPoint() else DEGENERATE
 
 
 def _jacobi(A):
@@ -300,7 +289,7 @@ class FixedLagSmoother:
             elif gkeys:
                 lay.add(H, g, gkeys, Hs, gs)
             for f in smart:
-                self._smart_status[id(f)] = _status_code(f.point())   # the triangulation just made
+                self._smart_status[id(f)] = status_of(f.point())   # the triangulation just made
         if with_prior and self.prior is not None:
             Hp, gp = self.prior_system(cur)
             lay.add(H, g, self.prior.keys, Hp, gp)
