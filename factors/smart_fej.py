@@ -29,9 +29,7 @@ point together, ``F n_pose + E n_point = 0`` at x_lin for any point, so
 """
 import numpy as np
 
-from vins_graph.lie import SO3
-
-from .triangulation import VALID, triangulate
+from .triangulation import VALID, _starts, _sum, triangulate
 
 
 def _poses(values, keys, unique=None):
@@ -42,22 +40,6 @@ def _poses(values, keys, unique=None):
     R = np.array([p.rotation().matrix() for p in poses])
     t = np.array([p.translation() for p in poses])
     return R[inv], t[inv]
-
-
-def _project(K, R_BC, t_BC, R, t, P):
-    """Pixels, d pi/dp_C (N, 2, 3) and the body-frame point q (N, 3) for N (pose, point) pairs."""
-    q = np.einsum("nji,nj->ni", R, P - t)                 # R^T (P - t)
-    pc = (q - t_BC) @ R_BC                                 # R_BC^T (q - t_BC)
-    x, y, z = pc[:, 0], pc[:, 1], pc[:, 2]
-    fx, fy, s, cx, cy = K
-    u = np.column_stack([fx * x / z + s * y / z + cx, fy * y / z + cy])
-    D = np.zeros((len(z), 2, 3))
-    D[:, 0, 0] = fx / z
-    D[:, 0, 1] = s / z
-    D[:, 0, 2] = -(fx * x + s * y) / z**2
-    D[:, 1, 1] = fy / z
-    D[:, 1, 2] = -fy * y / z**2
-    return u, D, q, z
 
 
 def triangulate_tracks(tracks, values, calib, triangulation):
@@ -73,14 +55,14 @@ def triangulate_tracks(tracks, values, calib, triangulation):
                        triangulation)
 
 
-def smart_fej_system(tracks, lin, cur, calib, layout, triangulation, points=None):
+def smart_fej_system(tracks, lin, cur, calib, layout, triangulation):
     """Dense (H, g) over ``layout`` of smart factors linearized FEJ-style, and each track's status.
 
     ``tracks``: list of (factor, keys, uv) with ``uv`` (m, 2) undistorted pixels;
     ``calib`` = (K5, R_BC, t_BC, sigma) with K5 = (fx, fy, skew, cx, cy);
     ``triangulation``: :class:`factors.triangulation.TriangulationParams`.
     Each point is triangulated afresh at ``cur`` (:func:`triangulate_tracks`, GTSAM's
-    ``triangulateSafe`` for all tracks at once), or ``points`` gives that result.
+    ``triangulateSafe`` for all tracks at once).
     ``lin`` may be ``cur`` (no frozen variable), and then (H, g) is what GTSAM's smart
     factors give there.  Degenerate, outlier or behind-camera tracks contribute nothing
     (ZERO_ON_DEGENERACY), as in gtsam, nor do tracks behind a camera at the frozen poses.
@@ -91,7 +73,7 @@ def smart_fej_system(tracks, lin, cur, calib, layout, triangulation, points=None
     g = np.zeros(layout.dim)
     if not tracks:
         return H, g, np.zeros(0, dtype=int)
-    points, status = triangulate_tracks(tracks, cur, calib, triangulation) if points is None else points
+    points, status = triangulate_tracks(tracks, cur, calib, triangulation)
     rows = np.flatnonzero(status == VALID)
     if not len(rows):
         return H, g, status
@@ -136,9 +118,9 @@ def _schur(K, R_BC, t_BC, sigma, track, nt, offsets, R_l, t_l, R_c, t_c, P, z_me
     with np.errstate(divide="ignore", invalid="ignore"):
         iz = 1.0 / z_l
         a = fx * pc[0] + sk * pc[1]
-        u = np.stack([a * iz + cx, fy * pc[1] * iz + cy])
-        if same:
+        if same:                                   # the residual's pixels: at the current poses
             z_c = z_l
+            u = np.stack([a * iz + cx, fy * pc[1] * iz + cy])
         else:
             Rc, tc = _cm(R_c), _cm(t_c)
             dc = Pc - tc
@@ -157,10 +139,10 @@ def _schur(K, R_BC, t_BC, sigma, track, nt, offsets, R_l, t_l, R_c, t_c, P, z_me
                    C[:, 0] * q[1] - C[:, 1] * q[0]], axis=1)                           # C [q]x, (2, 3, n)
     F = np.concatenate([Cq, -C], axis=1)                                              # (2, 6, n)
     E = np.stack([C[:, 0] * Rl[j, 0] + C[:, 1] * Rl[j, 1] + C[:, 2] * Rl[j, 2] for j in range(3)], axis=1)
-    starts = np.flatnonzero(np.r_[True, track[1:] != track[:-1]])
-    behind = np.add.reduceat(((z_l <= 0) | (z_c <= 0)).astype(float), starts) > 0
+    starts = _starts(track)
+    behind = _sum(((z_l <= 0) | (z_c <= 0)).astype(float), starts) > 0
     finite = np.isfinite(F).all(axis=(0, 1)) & np.isfinite(E).all(axis=(0, 1)) & np.isfinite(r).all(axis=0)
-    bad = behind | (np.add.reduceat((~finite).astype(float), starts) > 0)
+    bad = behind | (_sum((~finite).astype(float), starts) > 0)
     # a dropped track's views are zeroed, not just masked: the sums below would carry an inf or NaN
     keep = ~bad[track]
     F[:, :, ~keep] = 0.0
@@ -169,7 +151,7 @@ def _schur(K, R_BC, t_BC, sigma, track, nt, offsets, R_l, t_l, R_c, t_c, P, z_me
     # per-track sums: E^T E and E^T r
     EtE = (E[:, :, None] * E[:, None, :]).sum(axis=0).reshape(9, n)
     Etr = (E * r[:, None]).sum(axis=0)
-    tsum = np.add.reduceat(np.concatenate([EtE, Etr]), starts, axis=1)                 # (12, nt)
+    tsum = _sum(np.concatenate([EtE, Etr]), starts)                 # (12, nt)
     A = np.moveaxis(tsum[:9].reshape(3, 3, nt), 2, 0)
     ev = np.linalg.eigvalsh(A)
     good = ~bad & (ev[:, 0] > 1e-12 * ev[:, 2])                  # condition number below 1e12

@@ -94,29 +94,28 @@ def main(argv=None):
     else:
         ds = simulate(SimConfig(trajectory="circle", duration=args.duration, seed=1, max_features=100))
         init = resolve_initial(ds, RunConfig(init="draw"))
-    per_kf = {}
+    times = {}                           # method -> ms per keyframe of each counted run
     methods = split_method_list(args.methods)
     for rep in range(args.repeat):
         # interleaved repeats: a slow spell of the machine then costs every method alike
         for m in methods:
-            if rep and m not in per_kf:
+            if rep and m not in times:
                 continue                 # failed the first time
             profiled = m == args.profile and rep == 0
             ms = run_one(m, ds, init, args, profile=profiled,
                          label=m if args.repeat == 1 else f"{m} [{rep + 1}/{args.repeat}]")
             if ms is None:
                 continue
-            per_kf.setdefault(m, [])
+            times.setdefault(m, [])
             if not (profiled and args.repeat > 1):      # the profiler's overhead stays out of the statistics
-                per_kf[m].append(ms)
-    runs = per_kf
-    # the least disturbed run of each method (as timeit does): a busy spell of a shared machine only
-    # ever adds time
-    per_kf = {m: float(np.min(v)) for m, v in runs.items() if v}
+                times[m].append(ms)
+    # the least disturbed run of each method (as timeit does): a busy spell of the machine only ever
+    # adds time
+    per_kf = {m: min(v) for m, v in times.items() if v}
     if args.repeat > 1:
-        for m, v in ((m, v) for m, v in runs.items() if v):
-            print(f"{m:20s} best per keyframe {min(v):7.2f} ms, median {np.median(v):7.2f} ms over "
-                  f"{len(v)} runs")
+        for m, best in per_kf.items():
+            print(f"{m:20s} best per keyframe {best:7.2f} ms, median {np.median(times[m]):7.2f} ms over "
+                  f"{len(times[m])} runs")
     for base in ("gtsam:batch", "gtsam:isam2"):
         if base in per_kf:
             for m, v in per_kf.items():

@@ -2,7 +2,19 @@
 import gtsam
 import numpy as np
 
+from vins_graph.smoother.problem import key_dim
 from vins_graph.smoother.window import Layout
+
+
+def retraction(keys):
+    """(values, delta) -> values (+) delta, delta stacked over ``keys`` in order, with GTSAM's retractions."""
+    def plus(vals, delta):
+        vv, o = gtsam.VectorValues(), 0
+        for key in keys:
+            vv.insert(key, delta[o:o + key_dim(key)])
+            o += key_dim(key)
+        return vals.retract(vv)
+    return plus
 
 
 def all_factors(sm):

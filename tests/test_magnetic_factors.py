@@ -5,9 +5,11 @@ from gtsam.symbol_shorthand import M, X
 from scipy.spatial.transform import Rotation
 
 from factors.magnetic import gradient_factor_covariance, mag_field_factor, mag_gradient_factor
+from helpers_smoother import retraction
 from vins_graph.lie import SO3, numerical_jacobian
 from vins_graph.magnetic import fit_field
 from vins_graph.sim import SimConfig, simulate
+from vins_graph.smoother.problem import key_dim
 
 
 def _values(rng):
@@ -21,17 +23,9 @@ def _values(rng):
 def _check_jacobians(factor, values, keys, h=1e-6):
     """Each analytic column against central differences of the whitened error under values.retract."""
     A, _ = factor.linearize(values).jacobian()      # whitened, columns in the order of the keys
-    dims = [6 if gtsam.Symbol(k).chr() == ord("x") else 3 for k in keys]
-    offsets = np.cumsum([0] + dims)
-
-    def retract(vals, d):
-        delta = gtsam.VectorValues()
-        for k, o, n in zip(keys, offsets, dims):
-            delta.insert(k, d[o:o + n])
-        return vals.retract(delta)
-
-    num = numerical_jacobian(factor.whitenedError, values, dim=sum(dims), eps=h, plus=retract)
-    for col in range(sum(dims)):
+    n = sum(key_dim(k) for k in keys)
+    num = numerical_jacobian(factor.whitenedError, values, dim=n, eps=h, plus=retraction(keys))
+    for col in range(n):
         assert np.allclose(A[:, col], num[:, col], atol=1e-6 * max(1.0, np.abs(num[:, col]).max())), col
 
 

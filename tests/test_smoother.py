@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from helpers_smoother import all_factors, batch_gap
+from helpers_smoother import all_factors, batch_gap, retraction
 from vins_graph.errors import DatasetError
 from vins_graph.estimators import RunConfig, available_methods, resolve_initial, run_method
 from vins_graph.io import ImuData
@@ -361,19 +361,6 @@ def test_invariant_local_matches_the_per_keyframe_definitions():
     assert o == len(d)
 
 
-def _retraction(keys):
-    """(values, delta) -> values (+) delta over ``keys`` stacked in order, with GTSAM's retractions."""
-    from vins_graph.smoother.problem import key_dim
-
-    def plus(vals, delta):
-        vv, o = gtsam.VectorValues(), 0
-        for key in keys:
-            vv.insert(key, delta[o:o + key_dim(key)])
-            o += key_dim(key)
-        return vals.retract(vv)
-    return plus
-
-
 def _random_values(rng, keys):
     """Random poses, velocities and biases at ``keys``."""
     vals = gtsam.Values()
@@ -399,7 +386,7 @@ def test_prior_coordinates_are_the_tangent_at_the_reference_and_congruence_is_de
     keys = [X(3), V(3), B(3), X(4), X(5), V(5), B(5)]
     ref, cur = _random_values(rng, keys), _random_values(rng, keys)
     m = make_mode(mode)
-    plus = _retraction(keys)
+    plus = retraction(keys)
     d0, J0 = m.local(keys, ref, ref)
     assert np.abs(d0).max() < 1e-12
     np.testing.assert_allclose(J0, np.eye(len(J0)), rtol=0, atol=1e-12)
@@ -479,7 +466,7 @@ def test_ground_truth_mode_prior_is_least_at_the_initial_estimate(short, mode):
     p0 = sm.prior0
     x0 = sm.values
     keys = p0.keys
-    plus = _retraction(keys)
+    plus = retraction(keys)
     cost = lambda x: np.array([sm.prior_cost(x)])                       # noqa: E731
     n = sum(key_dim(k) for k in keys)
     grad = numerical_jacobian(cost, x0, dim=n, plus=plus, eps=1e-7)[0]

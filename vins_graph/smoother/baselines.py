@@ -117,7 +117,7 @@ class GtsamFixedLag:
         self._cov_cache = None            # (estimate, keys, inverse window Hessian)
 
     def _kf_keys(self, k):
-        return keyframe_keys(k) + ([M(k)] if self.mag_fit is not None else [])
+        return keyframe_keys(k, magnetometer=self.mag_fit is not None)
 
     def _graph(self):
         graph = gtsam.NonlinearFactorGraph()

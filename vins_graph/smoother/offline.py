@@ -42,7 +42,7 @@ from ..estimators import RunConfig, RunResult, register, resolve_initial, run_me
 from ..magnetic import field_fit_for
 from . import rows_to_estimate
 from .baselines import initial_prior_factor
-from .problem import ImuStream, Options, TrackBook, anchored, imu_params, keyframe_schedule
+from .problem import ImuStream, Options, TrackBook, anchored, imu_params, key_dim, keyframe_schedule
 
 OFFLINE_DEFAULTS = {"offline_iterations": 100, "offline_rel_tol": 1e-6, "init_method": "smoother:invariant",
                     "offline_landmarks": "explicit"}
@@ -248,7 +248,7 @@ def sparse_pose_covariances(graph, values, keys):
     import scipy.sparse.linalg
     gfg = graph.linearize(values)
     order = sorted(gfg.keys())
-    dims = [_dim(k) for k in order]
+    dims = [key_dim(k) for k in order]
     offset = dict(zip(order, np.concatenate([[0], np.cumsum(dims)[:-1]]).astype(int)))
     n = int(sum(dims))
     i, j, v = gfg.sparseJacobian_()
@@ -268,8 +268,3 @@ def sparse_pose_covariances(graph, values, keys):
             blk = Y[offset[k] + np.arange(6)][:, 6 * m:6 * m + 6]
             covs[k] = 0.5 * (blk + blk.T)
     return covs
-
-
-def _dim(key):
-    kind = chr(gtsam.Symbol(key).chr())
-    return {"x": 6, "b": 6}.get(kind, 3)                  # poses and biases; velocities, fields, landmarks

@@ -16,14 +16,14 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, V, X
+from gtsam.symbol_shorthand import B, M, V, X
 
 from factors.triangulation import TriangulationParams
 
 from ..errors import ConfigError, DatasetError
 from ..zupt import ZuptOptions
 
-DIMS = {"x": 6, "v": 3, "b": 6, "m": 3}
+DIMS = {"x": 6, "v": 3, "b": 6, "m": 3, "l": 3}       # l: a landmark (offline:batch)
 
 
 def key_dim(key):
@@ -35,8 +35,9 @@ def key_kind(key):
     return chr(key >> 56)
 
 
-def keyframe_keys(k):
-    return [X(k), V(k), B(k)]
+def keyframe_keys(k, magnetometer=False):
+    """The variables of keyframe k: X, V, B, and the world field M with the magnetometer."""
+    return [X(k), V(k), B(k)] + ([M(k)] if magnetometer else [])
 
 
 @dataclass

@@ -213,8 +213,7 @@ class FixedLagSmoother:
         return fit
 
     def _kf_keys(self, k):
-        """The variables of keyframe k: X, V, B, and M with the magnetometer."""
-        return keyframe_keys(k) + ([M(k)] if self.mag_fit is not None else [])
+        return keyframe_keys(k, magnetometer=self.mag_fit is not None)
 
     def _add_magnetic(self, k, kp):
         """M(k) from the fitted field at the predicted pose, its field factor and the gradient factor from kp."""
@@ -360,9 +359,7 @@ class FixedLagSmoother:
         As = A * s[:, None]
         As *= s[None, :]
         try:
-            if not np.isfinite(As).all():
-                raise ValueError("array must not contain infs or NaNs")   # as scipy's check_finite would
-            fac = scipy.linalg.cho_factor(As, overwrite_a=True, check_finite=False)
+            fac = scipy.linalg.cho_factor(As, overwrite_a=True)
             if lam == 0.0:
                 self._cov_factor = (H, fac, s)       # the output covariance reuses this factorization
             return s * scipy.linalg.cho_solve(fac, -s * g, check_finite=False)
@@ -555,19 +552,18 @@ class FixedLagSmoother:
             for key in rest:
                 if not self.lin.exists(key):
                     copy_key(self.lin, self.values, key)
-            _, lin = self._points()
-            ref = gtsam.Values(lin)
+            _, ref = self._points()             # a fresh Values: x_lin over the estimate
             if not self.mode.identity_jacobian:
                 raise ValueError(f"prior mode {self.mode.name} freezes the linearization but its Jacobian is not I")
             d, _ = self.mode.local(rest, ref, cur)
-            Hp, gp = Hn, gn - Hn @ d
+            gp = gn - Hn @ d
         else:
             # the point this system was linearized at, where the prior is exact (d = 0, J = I in every
             # mode): the last step's snapshot, or a copy of the estimate (it changes in place; extra
             # keys are unused)
             ref = at if at is not None else gtsam.Values(cur)
-            Hp, gp = Hn, gn
-        self.prior = Prior(rest, 0.5 * (Hp + Hp.T), gp, ref)
+            gp = gn
+        self.prior = Prior(rest, Hn, gp, ref)         # Hn is symmetrized above
         if self.history is None:
             self.tracks.forget(absorbed)
         for key in mkeys:
