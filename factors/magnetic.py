@@ -1,9 +1,20 @@
 """Magnetic factors: the world field M(k) at each keyframe, seen by the array and carried along the path.
 
-``M(k)`` is a 3-vector variable (world frame, microtesla).  Both factors are
-``gtsam.CustomFactor``s with analytic Jacobians under Pose3's body-side
+``M(k)`` is a 3-vector variable (world frame, microtesla).  Every factor here is a
+``gtsam.CustomFactor`` with analytic Jacobians under Pose3's body-side
 retraction (``R Exp(w)``, ``p + R rho``, tangent order (w, rho)); the tests
 check them against numerical derivatives through gtsam's own ``retract``.
+
+Two ways to use the array (the smoother's option ``mag_samples``):
+
+* ``all`` (default): :func:`mag_interval_factor` puts every array sample of a
+  keyframe interval, and the field's change along it, into one factor on
+  (X(k), V(k), M(k), M(k+1)); the first keyframe has a field factor.  The
+  samples between keyframes carry the velocity: ``dB/dt = R G R^T v``.
+* ``keyframes``: the fit at each keyframe only (10 Hz of the array's 100 Hz),
+  a field factor each and the gradient factor between them (below).  On the
+  60 s circle (seed 1, dipoles) it left ``smoother:invariant`` at 0.121 m
+  against 0.054 m with every sample and ``mvins:ri``'s 0.057 m.
 
 ``mag_field_factor(X(k), M(k), z, cov)``: the array's fitted body field,
 ``r = R_k^T M_k - z``, so ``dr/dw = [R^T M]x``, ``dr/drho = 0``, ``dr/dM = R^T``.
@@ -94,22 +105,160 @@ def gradient_factor_covariance(R0, R1, dp_G, C_g0, C_g1, floor_uT=1e-4):
     return D @ (0.5 * (C_g0 + C_g1)) @ D.T + floor_uT ** 2 * np.eye(3)
 
 
-def keyframe_magnetic_factors(fit, k, t, T, prev=None):
-    """What keyframe k (time t, pose T) adds: M(k)'s start value R z, its field factor and, with
-    ``prev = (kp, t_p, T_p)``, the gradient factor from keyframe kp.
+def keyframe_magnetic_factors(fit, k, t, T, prev=None, samples=None):
+    """What keyframe k (time t, pose T) adds: M(k)'s start value R z and its factors.
 
-    ``fit`` is the array's :class:`vins_graph.magnetic.FieldFit`; returns (M_start, [(oldest keyframe,
-    factor), ...]), the oldest keyframe being where a fixed-lag window absorbs the factor.
+    ``fit`` is the array's :class:`vins_graph.magnetic.FieldFit`; ``prev = (kp, t_p, T_p)`` the
+    keyframe before (None at the first).  With ``samples = (deltas, v_p, b_p, g_G)`` (``deltas`` the
+    IMU stream's :meth:`deltas_at`, kp's velocity and bias estimates, gravity) every array sample
+    after kp's time enters through one :func:`mag_interval_factor` on (X(kp), V(kp), M(kp), M(k)),
+    and only the first keyframe gets a field factor of its own.  Without, the keyframe rule: a
+    field factor at every keyframe and the trapezoid gradient factor from kp.
+
+    Returns (M_start, [(oldest keyframe, factor), ...]), the oldest keyframe being where a fixed-lag
+    window absorbs the factor.
     """
-    from gtsam.symbol_shorthand import M, X
+    from gtsam.symbol_shorthand import M, V, X
     z, G, C = fit.at(t)
     R = T.rotation().matrix()
-    added = [(k, mag_field_factor(X(k), M(k), z, C[:3, :3]))]
+    added = []
+    if prev is None or samples is None:
+        added.append((k, mag_field_factor(X(k), M(k), z, C[:3, :3])))
     if prev is not None:
         kp, t_p, T_p = prev
-        zp, Gp, Cp = fit.at(t_p)
-        cov = gradient_factor_covariance(T_p.rotation().matrix(), R, T.translation() - T_p.translation(),
-                                         Cp[3:, 3:], C[3:, 3:])
-        added.append((kp, mag_gradient_factor(X(kp), M(kp), X(k), M(k), Gp, G, cov)))
+        if samples is not None:
+            deltas, v_p, b_p, g_G = samples
+            L, b = interval_information(fit, t_p, t, T_p.rotation().matrix(), v_p, b_p, g_G, deltas)
+            added.append((kp, mag_interval_factor(X(kp), V(kp), M(kp), M(k), L, b, g_G)))
+        else:
+            zp, Gp, Cp = fit.at(t_p)
+            cov = gradient_factor_covariance(T_p.rotation().matrix(), R, T.translation() - T_p.translation(),
+                                             Cp[3:, 3:], C[3:, 3:])
+            added.append((kp, mag_gradient_factor(X(kp), M(kp), X(k), M(k), Gp, G, cov)))
     return R @ z, added
 
+
+def interval_information(fit, t_p, t, R_p, v_p, b_p, g_G, deltas, eps=1e-9):
+    """:func:`whitened_information` of the interval (t_p, t]: nodes at t_p, every fit sample after it
+    and t (a sample or interpolated), the IMU deltas from t_p at each."""
+    i0 = int(np.searchsorted(fit.t, t_p + eps, side="left"))
+    i1 = int(np.searchsorted(fit.t, t + eps, side="right"))
+    inside = np.arange(i0, i1)
+    ends_on_sample = len(inside) > 0 and abs(fit.t[inside[-1]] - t) <= eps
+    z0, G0, C0 = fit.at(t_p)
+    zs, Gs, Cs = [z0[None]], [G0[None]], [C0[None]]
+    times = [np.array([t_p]), fit.t[inside]]
+    zs.append(fit.B_I[inside]); Gs.append(fit.G_I[inside]); Cs.append(fit.cov[inside])
+    measured = [False] + [True] * len(inside)
+    if not ends_on_sample:
+        z1, G1, C1 = fit.at(t)
+        zs.append(z1[None]); Gs.append(G1[None]); Cs.append(C1[None])
+        times.append(np.array([t]))
+        measured.append(False)
+    node_t = np.concatenate(times)
+    dR, dp = deltas(node_t, b_p)
+    W, y, Sigma = interval_model(node_t - t_p, dR, dp, np.concatenate(zs), np.concatenate(Gs), np.concatenate(Cs),
+                                 np.array(measured), R_p.T @ np.asarray(v_p, dtype=float),
+                                 R_p.T @ np.asarray(g_G, dtype=float))
+    return whitened_information(W, y, Sigma)
+
+
+# ---------------------------------------------------------------- every array sample of an interval
+def interval_model(tau, dR, dp, z, G, C, measured, u, gamma, floor_uT=1e-4):
+    """The array samples of one keyframe interval as a linear model ``y = W theta + e``, e ~ N(0, Sigma).
+
+    The interval runs from keyframe k (tau = 0) to keyframe k+1; its nodes are k's time, every
+    array sample after it, and k+1's time.  Per node i: ``tau`` (N,), the IMU's preintegrated
+    ``dR`` (N, 3, 3) and ``dp`` (N, 3) from keyframe k, the fit's body field ``z`` (N, 3), gradient
+    ``G`` (N, 3, 3) and 8x8 covariance ``C``; ``measured`` (N,) marks the nodes whose field is a
+    row (the samples after k's time).  ``u``, ``gamma``: the current R_k^T v_k and R_k^T g, for the
+    noise model's displacements only.
+
+    ``theta = (R_k^T M_k, R_k^T v_k, R_k^T g, R_k^T M_k+1)``.  In body frame k the sample at tau_i
+    is at ``d(tau) = u tau + gamma tau^2/2 + dp(tau)`` and sees ``dR_i^T f_i`` with ``f`` the field
+    there.  Eq. (12) integrated node to node by the trapezoid rule with each node's own gradient,
+    ``f_s = f_s-1 + (Gt_s-1 + Gt_s)/2 (d_s - d_s-1)``, ``Gt_i = dR_i G_i dR_i^T``, is linear in
+    theta: ``f_s = m + A_s u + B_s gamma + c_s``.  Rows: each measured node ``dR_s z_s - c_s =
+    m + A_s u + B_s gamma`` (noise the fit's field noise rotated, minus the integrated gradient
+    noise), and the field at k+1, ``0 = m + A_N u + B_N gamma + c_N - m1`` (noise the integrated
+    gradient noise).  Every node's 8 fit errors (field and gradient, correlated) are independent
+    of the other nodes', as the filter's input noise is; a floor keeps Sigma positive definite.
+    """
+    n = len(tau)
+    Gt = dR @ G @ np.swapaxes(dR, 1, 2)
+    h = np.diff(tau)
+    h2 = 0.5 * np.diff(tau ** 2)
+    ddp = np.diff(dp, axis=0)
+    Gbar = 0.5 * (Gt[:-1] + Gt[1:])                              # per segment
+    A = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(Gbar * h[:, None, None], axis=0)])
+    B = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(Gbar * h2[:, None, None], axis=0)])
+    c = np.concatenate([np.zeros((1, 3)), np.cumsum(np.einsum("sij,sj->si", Gbar, ddp), axis=0)])
+    # d f_s / d(node i's 8 fit errors): the gradient part, through the segments on either side of i
+    seg_d = u[None] * h[:, None] + gamma[None] * h2[:, None] + ddp            # (N-1, 3) body-k displacement
+    dGd = np.zeros((n - 1, 2, 3, 5))                                          # segment s, its end (0: s-1, 1: s)
+    for e, node in ((0, slice(0, n - 1)), (1, slice(1, n))):
+        body = np.einsum("sji,sj->si", dR[node], seg_d)                       # dR_i^T d: in node i's body frame
+        dGd[:, e] = 0.5 * dR[node] @ gradient_design(body).reshape(n - 1, 3, 8)[:, :, 3:]
+    dF = np.zeros((n, 3, n, 8))                                               # d f_s / d noise_i
+    for s in range(1, n):
+        dF[s] = dF[s - 1]
+        dF[s, :, s - 1, 3:] += dGd[s - 1, 0]
+        dF[s, :, s, 3:] += dGd[s - 1, 1]
+    rows = np.flatnonzero(measured)
+    m = len(rows)
+    W = np.zeros((3 * m + 3, 12))
+    y = np.zeros(3 * m + 3)
+    E = np.zeros((3 * m + 3, n, 8))                                           # rows' error / node noise
+    for q, s in enumerate(rows):
+        sl = slice(3 * q, 3 * q + 3)
+        W[sl, :3], W[sl, 3:6], W[sl, 6:9] = np.eye(3), A[s], B[s]
+        y[sl] = dR[s] @ z[s] - c[s]
+        E[sl] = -dF[s]
+        E[sl, s, :3] += dR[s]
+    W[-3:, :3], W[-3:, 3:6], W[-3:, 6:9], W[-3:, 9:] = -np.eye(3), -A[-1], -B[-1], np.eye(3)
+    y[-3:] = c[-1]
+    E[-3:] = dF[-1]
+    E = E.reshape(3 * m + 3, 8 * n)
+    Cn = np.zeros((8 * n, 8 * n))
+    for i in range(n):
+        Cn[8 * i:8 * i + 8, 8 * i:8 * i + 8] = C[i]
+    Sigma = E @ Cn @ E.T + floor_uT ** 2 * np.eye(3 * m + 3)
+    return W, y, Sigma
+
+
+def whitened_information(W, y, Sigma, rel_tol=1e-10):
+    """The least-squares cost 1/2 |y - W theta|^2_Sigma as a whitened residual ``L theta - b``.
+
+    ``Lambda = W^T Sigma^-1 W = V diag(l) V^T``; ``L = diag(sqrt l) V^T`` over the directions the
+    samples inform (l above ``rel_tol`` of the largest; in a uniform field the velocity's are not)
+    and ``b = diag(1/sqrt l) V^T W^T Sigma^-1 y``: the same cost up to a constant."""
+    from scipy.linalg import cho_factor, cho_solve
+    cf = cho_factor(Sigma, lower=True)
+    Lam = W.T @ cho_solve(cf, W)
+    eta = W.T @ cho_solve(cf, y)
+    lam, V = np.linalg.eigh(0.5 * (Lam + Lam.T))
+    keep = lam > rel_tol * lam[-1]
+    lam, V = lam[keep], V[:, keep]
+    return np.sqrt(lam)[:, None] * V.T, (V.T @ eta) / np.sqrt(lam)
+
+
+def mag_interval_factor(pose, vel, field0, field1, L, b, g_G):
+    """The interval's samples on (X(k), V(k), M(k), M(k+1)): ``r = L theta(X) - b``, unit noise,
+    ``theta = R_k^T (M_k, v_k, g, M_k+1)`` (:func:`interval_model`)."""
+    L, b, g_G = np.asarray(L, dtype=float), np.asarray(b, dtype=float), np.asarray(g_G, dtype=float)
+    noise = gtsam.noiseModel.Unit.Create(len(b))
+
+    def error(this, values, jacobians):
+        R = values.atPose3(pose).rotation().matrix()
+        vecs = np.stack([values.atVector(field0), values.atVector(vel), g_G, values.atVector(field1)])
+        body = vecs @ R                                        # rows R^T a
+        r = L @ body.ravel() - b
+        if jacobians is not None:
+            J_w = np.vstack([SO3.hat(a) for a in body])        # d(R^T a)/dw = [R^T a]x
+            jacobians[0] = np.hstack([L @ J_w, np.zeros((len(b), 3))])
+            jacobians[1] = L[:, 3:6] @ R.T
+            jacobians[2] = L[:, :3] @ R.T
+            jacobians[3] = L[:, 9:] @ R.T
+        return r
+
+    return gtsam.CustomFactor(noise, [pose, vel, field0, field1], error)

@@ -102,3 +102,137 @@ def test_residuals_at_the_ground_truth_lie_within_their_noise():
     assert np.mean(chi_grad_sigma) > 10 * np.mean(chi_grad), np.mean(chi_grad_sigma)
     # the field's covariance is conservative (the residual variance factor, vins_graph.magnetic)
     assert np.mean(chi_field) < 6.0, np.mean(chi_field)
+
+
+# ------------------------------------------------------------ the interval factor (every array sample)
+def _interval_values(rng):
+    from gtsam.symbol_shorthand import V
+    v = _values(rng)
+    v.insert(V(0), rng.normal(0, 1, 3))
+    return v
+
+
+def _random_whitening(rng, q=10):
+    return rng.normal(size=(q, 12)), rng.normal(size=q)
+
+
+def test_interval_factor_jacobians():
+    from gtsam.symbol_shorthand import V
+    from factors.magnetic import mag_interval_factor
+    rng = np.random.default_rng(5)
+    values = _interval_values(rng)
+    L, b = _random_whitening(rng)
+    f = mag_interval_factor(X(0), V(0), M(0), M(1), L, b, np.array([0, 0, -9.81]))
+    _check_jacobians(f, values, [X(0), V(0), M(0), M(1)])
+
+
+def test_interval_factor_is_invariant_to_a_world_yaw_and_translation():
+    from gtsam.symbol_shorthand import V
+    from factors.magnetic import mag_interval_factor
+    rng = np.random.default_rng(6)
+    values = _interval_values(rng)
+    R_w, t_w = SO3.exp([0, 0, -2.1]), np.array([-4.0, 7.0, 2.0])
+    moved = gtsam.Values()
+    T = values.atPose3(X(0))
+    moved.insert(X(0), gtsam.Pose3(gtsam.Rot3(R_w @ T.rotation().matrix()), R_w @ T.translation() + t_w))
+    for key in (V(0), M(0), M(1)):
+        moved.insert(key, R_w @ values.atVector(key))
+    f = mag_interval_factor(X(0), V(0), M(0), M(1), *_random_whitening(rng), np.array([0, 0, -9.81]))
+    assert np.abs(f.unwhitenedError(values) - f.unwhitenedError(moved)).max() < 1e-12
+
+
+def _linear_field_interval(rng, n=11, dt=0.01):
+    """A rotating, accelerating body in a field linear in position: z, G, dR and dp as the array
+    and the IMU give them, and theta, computed directly from the states."""
+    g = np.array([0, 0, -9.81])
+    B0, Gw = rng.normal(0, 30, 3), _sym_traceless(rng, 1)[0]
+    tau = np.arange(n) * dt
+    w, a_G = rng.normal(0, 1, 3), rng.normal(0, 2, 3)
+    R = np.array([SO3.exp(w * t) for t in tau]) @ SO3.exp(rng.normal(size=3))
+    v0, p0 = rng.normal(0, 1, 3), rng.normal(0, 3, 3)
+    p = p0 + v0 * tau[:, None] + 0.5 * a_G * tau[:, None] ** 2
+    z = np.einsum("nji,nj->ni", R, B0 + p @ Gw.T)                            # R_i^T B(p_i)
+    G = np.swapaxes(R, 1, 2) @ Gw @ R
+    dR = R[0].T @ R
+    dp = (p - p0 - v0 * tau[:, None] - 0.5 * g * tau[:, None] ** 2) @ R[0]      # R_0^T (...)
+    theta = np.r_[R[0].T @ (B0 + Gw @ p0), R[0].T @ v0, R[0].T @ g, R[0].T @ (B0 + Gw @ p[-1])]
+    return tau, dR, dp, z, G, theta, R[0].T @ v0, R[0].T @ g
+
+
+def test_interval_model_is_exact_in_a_linear_field():
+    """In a field linear in position the trapezoid rule is exact, so y = W theta at the true states."""
+    from factors.magnetic import interval_model
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        tau, dR, dp, z, G, theta, u, gamma = _linear_field_interval(rng)
+        measured = np.r_[False, np.ones(len(tau) - 1, dtype=bool)]
+        W, y, Sigma = interval_model(tau, dR, dp, z, G, np.tile(np.eye(8) * 1e-4, (len(tau), 1, 1)), measured,
+                                     u, gamma)
+        assert W.shape == (3 * (len(tau) - 1) + 3, 12)
+        assert np.abs(y - W @ theta).max() < 1e-9 * np.abs(y).max()
+
+
+def test_interval_noise_model_matches_monte_carlo():
+    """Sigma against the sample covariance of y - W theta over noisy fits (field and gradient, correlated)."""
+    from factors.magnetic import interval_model
+    rng = np.random.default_rng(8)
+    tau, dR, dp, z, G, theta, u, gamma = _linear_field_interval(rng, n=6)
+    n = len(tau)
+    S = rng.normal(size=(n, 8, 8)) * 0.05
+    C = S @ np.swapaxes(S, 1, 2) + 1e-4 * np.eye(8)
+    measured = np.r_[False, np.ones(n - 1, dtype=bool)]
+    _, _, Sigma = interval_model(tau, dR, dp, z, G, C, measured, u, gamma, floor_uT=0.0)
+    from vins_graph.io.mag import gradient_matrix
+    draws = []
+    for _ in range(3000):
+        e = np.einsum("nij,nj->ni", np.linalg.cholesky(C), rng.normal(size=(n, 8)))
+        W, y, _ = interval_model(tau, dR, dp, z + e[:, :3], G + gradient_matrix(e[:, 3:]), C, measured, u, gamma)
+        draws.append(y - W @ theta)
+    Li = np.linalg.inv(np.linalg.cholesky(Sigma))
+    emp = np.cov((np.array(draws) @ Li.T).T)          # whitened: I in every direction, about 0.02 per entry
+    assert np.abs(emp - np.eye(len(Sigma))).max() < 0.1
+
+
+def test_whitened_information_keeps_the_cost():
+    from factors.magnetic import whitened_information
+    rng = np.random.default_rng(9)
+    W, y = rng.normal(size=(30, 12)), rng.normal(size=30)
+    S = rng.normal(size=(30, 30))
+    Sigma = S @ S.T + np.eye(30)
+    L, b = whitened_information(W, y, Sigma)
+
+    def full(th):
+        r = y - W @ th
+        return 0.5 * r @ np.linalg.solve(Sigma, r)
+    th = rng.normal(size=(4, 12))
+    diffs = [full(t) - 0.5 * np.sum((L @ t - b) ** 2) for t in th]
+    assert np.ptp(diffs) < 1e-9 * max(1.0, abs(diffs[0]))
+
+
+def test_interval_factor_at_the_ground_truth_lies_within_its_noise():
+    """Every array sample of 0.1 s intervals on the dipole scene, with the true states, the true
+    biases in the IMU deltas and the true field: the whitened residual's chi-square per row is
+    near 1 or below (the fits' residual variance factor is conservative, see the keyframe test)."""
+    from gtsam.symbol_shorthand import V
+    from factors.magnetic import interval_information, mag_interval_factor
+    from vins_graph.smoother.problem import ImuStream, imu_params
+    ds = simulate(SimConfig(duration=20.0, seed=10, mag_scene="dipoles"))
+    fit = fit_field(ds.mag, ds.calibration.magnetometer)
+    imu = ImuStream(ds.imu, imu_params(ds.calibration), 0.5)
+    g = ds.calibration.gravity
+    times = np.arange(1.0, 19.0, 0.1)
+    chi, rows = [], 0
+    for t0, t1 in zip(times[:-1], times[1:]):
+        values = gtsam.Values()
+        for key, t in ((0, t0), (1, t1)):
+            R, p, v, bg, ba = ds.groundtruth.state(t)
+            values.insert(X(key), gtsam.Pose3(gtsam.Rot3(R), p))
+            values.insert(V(key), v)
+            values.insert(M(key), ds.magfield.B_at(t))
+        R0, _, v0, bg, ba = ds.groundtruth.state(t0)
+        L, b = interval_information(fit, t0, t1, R0, v0, gtsam.imuBias.ConstantBias(ba, bg), g, imu.deltas_at)
+        f = mag_interval_factor(X(0), V(0), M(0), M(1), L, b, g)
+        chi.append(2 * f.error(values))
+        rows += len(b)
+    per_row = np.sum(chi) / rows
+    assert 0.2 < per_row < 1.5, per_row

@@ -28,16 +28,20 @@ def _initial(ds, yaw=1.0):
     return resolve_initial(ds, RunConfig(init="draw", init_yaw_sigma_deg=yaw))
 
 
-@pytest.mark.parametrize("mode", ["std", "invariant"])
-def test_marginalization_stays_exact(short, mode):
+@pytest.mark.parametrize("mode,samples", [("std", "all"), ("invariant", "all"), ("invariant", "keyframes")])
+def test_marginalization_stays_exact(short, mode, samples):
     """At ground-truth linearization the window's solution and covariance equal a batch solve over every
     factor ever added (the magnetic ones included) with the initial prior."""
     sm = FixedLagSmoother(short, _initial(short), mode,
-                          {**MAG, "ground_truth_linearization": True, "lag": 3, "keep_factors": True}).run()
+                          {**MAG, "mag_samples": samples, "ground_truth_linearization": True, "lag": 3,
+                           "keep_factors": True}).run()
     assert sum(1 for e in sm.history if e[0] == "marginalize") >= 10
     factors = all_factors(sm)
     magnetic = [f for f in factors if isinstance(f, gtsam.CustomFactor)]
-    assert len(magnetic) == 2 * len(sm.schedule) - 1           # a field factor each, a gradient factor between
+    n = len(sm.schedule)
+    # every sample: the first keyframe's field factor, then an interval factor each; the keyframe rule:
+    # a field factor each and a gradient factor between
+    assert len(magnetic) == (n if samples == "all" else 2 * n - 1)
     rel, rel_cov = batch_gap(sm, factors)
     assert rel < 1e-6 and rel_cov < 1e-6, (rel, rel_cov)
     # and the comparison would see a magnetic factor counted twice
@@ -80,8 +84,7 @@ def twelve_seconds():
 
 
 def test_offline_batch_takes_the_magnetometer(twelve_seconds):
-    """Every keyframe's field and gradient factors in the whole graph: measured 0.012 m against 0.071 m
-    without (seed 4: 0.015 against 0.077)."""
+    """Every interval's array samples in the whole graph: more than twice as accurate as without."""
     ds = twelve_seconds
     plain = evaluate(run_method("offline:batch", ds, RunConfig()).estimate, ds.groundtruth)
     r = run_method("offline:batch", ds, RunConfig(options=MAG))
@@ -90,7 +93,7 @@ def test_offline_batch_takes_the_magnetometer(twelve_seconds):
     assert 0.2 < mag.nees_ori < 8 and 0.2 < mag.nees_pos < 8
     c = r.info["counters"]
     assert c["mag_skipped_saturated"] == 0 and c["mag_skipped_ill_conditioned"] == 0
-    # one field factor per keyframe, one gradient factor per interval
+    # the first keyframe's field factor and one interval factor per interval (every array sample)
     from vins_graph.smoother import offline
     from vins_graph.smoother.problem import Options
     init = resolve_initial(ds, RunConfig())
@@ -99,7 +102,7 @@ def test_offline_batch_takes_the_magnetometer(twelve_seconds):
     fields = [k for k in values.keys() if gtsam.Symbol(k).chr() == ord("m")]
     assert fit is not None and len(fields) == len(times)
     custom = sum(isinstance(graph.at(i), gtsam.CustomFactor) for i in range(graph.size()))
-    assert custom == 2 * len(times) - 1 + len(start.info.get("static_keyframes", [])), custom
+    assert custom == len(times) + len(start.info.get("static_keyframes", [])), custom
 
 
 def test_gtsam_batch_takes_the_magnetometer(twelve_seconds):

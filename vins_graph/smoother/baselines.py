@@ -49,10 +49,10 @@ import numpy as np
 from gtsam.symbol_shorthand import B, M, V, X
 
 from factors.invariant_prior import pose_tangent_to_world
-from factors.magnetic import keyframe_magnetic_factors
 
 from .modes import StdMode, initial_information, nullspace_gtsam
-from .problem import ImuStream, TrackBook, anchored, imu_params, key_dim, keyframe_keys, keyframe_schedule
+from .problem import (ImuStream, TrackBook, anchored, imu_params, key_dim, keyframe_keys, keyframe_schedule,
+                      magnetic_factors)
 
 
 def initial_prior_factor(initial, nullspace_free=False):
@@ -202,8 +202,10 @@ class GtsamFixedLag:
             if self.mag_fit is not None:
                 # the world field M(k) with its field factor, and the gradient factor from kp (gtsam
                 # marginalizes them with the keyframes they touch)
-                prev = None if k == 0 else (kp, self.times[kp], self.estimate.atPose3(X(kp)))
-                M_k, added = keyframe_magnetic_factors(self.mag_fit, k, t, theta.atPose3(X(k)), prev)
+                prev = None if k == 0 else (kp, self.times[kp], self.estimate.atPose3(X(kp)),
+                                            self.estimate.atVector(V(kp)), self.estimate.atConstantBias(B(kp)))
+                M_k, added = magnetic_factors(self.mag_fit, self.opts, self.imu, self.ds.calibration.gravity, k, t,
+                                              theta.atPose3(X(k)), prev)
                 theta.insert(M(k), M_k)
                 for _, f in added:
                     new.add(f)

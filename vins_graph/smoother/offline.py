@@ -34,7 +34,6 @@ import numpy as np
 from gtsam.symbol_shorthand import B, M, V, X
 
 from factors.invariant_prior import pose_tangent_to_world
-from factors.magnetic import keyframe_magnetic_factors
 from factors.zero_velocity import body_velocity_factor, zero_motion_factor
 
 from ..errors import ConfigError, DivergenceError
@@ -42,7 +41,7 @@ from ..estimators import RunConfig, RunResult, register, resolve_initial, run_me
 from ..magnetic import field_fit_for
 from . import rows_to_estimate
 from .baselines import initial_prior_factor
-from .problem import ImuStream, Options, TrackBook, anchored, imu_params, key_dim, keyframe_schedule
+from .problem import ImuStream, Options, TrackBook, anchored, imu_params, key_dim, keyframe_schedule, magnetic_factors
 
 OFFLINE_DEFAULTS = {"offline_iterations": 100, "offline_rel_tol": 1e-6, "init_method": "smoother:invariant",
                     "offline_landmarks": "explicit"}
@@ -98,17 +97,19 @@ def build_graph(dataset, initial, opts, start, landmarks="smart"):
         values.insert(V(k), np.asarray(est.v_GI[r], dtype=float))
         values.insert(B(k), gtsam.imuBias.ConstantBias(np.asarray(est.ba[r]), np.asarray(est.bg[r])))
     graph = gtsam.NonlinearFactorGraph()
+    imu = ImuStream(ds.imu, imu_params(ds.calibration), opts.max_imu_gap_s)
     prior, _ = initial_prior_factor(init)
     graph.add(prior)
     if fit is not None:
         # M(k) from the fit at the start poses; the field and gradient factors of every keyframe
         for k in range(len(times)):
-            prev = None if k == 0 else (k - 1, times[k - 1], values.atPose3(X(k - 1)))
-            M_k, added = keyframe_magnetic_factors(fit, k, times[k], values.atPose3(X(k)), prev)
+            prev = None if k == 0 else (k - 1, times[k - 1], values.atPose3(X(k - 1)), values.atVector(V(k - 1)),
+                                        values.atConstantBias(B(k - 1)))
+            M_k, added = magnetic_factors(fit, opts, imu, ds.calibration.gravity, k, times[k],
+                                          values.atPose3(X(k)), prev)
             values.insert(M(k), M_k)
             for _, f in added:
                 graph.add(f)
-    imu = ImuStream(ds.imu, imu_params(ds.calibration), opts.max_imu_gap_s)
     for k in range(1, len(times)):
         pim = imu.preintegrate(times[k - 1], times[k], values.atConstantBias(B(k - 1)))
         graph.add(gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim))

@@ -103,6 +103,10 @@ class Options:
     magnetometer        the world field M(k) at each keyframe with the array's field and
                         gradient factors (:mod:`factors.magnetic`; needs mag.csv; off), in
                         smoother:*, gtsam:* and offline:batch
+    mag_samples         with the magnetometer: "all" (default) puts every array sample into one
+                        factor per keyframe interval (:func:`factors.magnetic.mag_interval_factor`),
+                        "keyframes" uses the fit at the keyframes only, with the trapezoid
+                        gradient factor between them
     """
     lag: int | None = None
     lag_s: float = 2.0
@@ -126,6 +130,7 @@ class Options:
     max_step: float = 0.5
     lost_s: float = 3.0
     magnetometer: bool = False
+    mag_samples: str = "all"
     zupt: ZuptOptions = field(default_factory=ZuptOptions)
     extra: dict = field(default_factory=dict)
 
@@ -156,6 +161,8 @@ class Options:
         opts.lag = None if opts.lag is None else int(opts.lag)
         if not isinstance(opts.magnetometer, bool):
             raise ConfigError(f"magnetometer is true or false, got {opts.magnetometer!r}")
+        if opts.mag_samples not in ("all", "keyframes"):
+            raise ConfigError(f"mag_samples must be all or keyframes, got {opts.mag_samples!r}")
         return opts
 
     def resolved(self, schedule):
@@ -222,17 +229,35 @@ class ImuStream:
         (0.0008 deg with the midpoint rule, ``tests/test_imu_integration.py``), a bias no noise
         model covers; it made the smoother's orientation NEES 5.9 on handheld.
         """
+        self._cover(t0, t1)
+        pim = gtsam.PreintegratedCombinedMeasurements(self.params, bias)
+        self._integrate(pim, t0, t1)
+        return pim
+
+    def deltas_at(self, times, bias):
+        """The preintegrated ``(dR (N, 3, 3), dp (N, 3))`` from ``times[0]`` to each of the sorted ``times``,
+        integrated piece by piece as :meth:`preintegrate` does (the magnetometer's interval factor)."""
+        self._cover(times[0], times[-1])
+        pim = gtsam.PreintegratedCombinedMeasurements(self.params, bias)
+        dR, dp = np.zeros((len(times), 3, 3)), np.zeros((len(times), 3))
+        dR[0] = np.eye(3)
+        for i in range(1, len(times)):
+            self._integrate(pim, times[i - 1], times[i])
+            dR[i], dp[i] = pim.deltaRij().matrix(), pim.deltaPij()
+        return dR, dp
+
+    def _cover(self, t0, t1):
         if t0 < self.t[0] - 1e-9 or t1 > self.t[-1] + 1e-9:
             raise DatasetError(self.source, f"no IMU data covering keyframes {t0:.9f}..{t1:.9f} "
                                             f"(IMU spans {self.t[0]:.3f}..{self.t[-1]:.3f} s)")
-        pim = gtsam.PreintegratedCombinedMeasurements(self.params, bias)
+
+    def _integrate(self, pim, t0, t1):
         ts, gyro, accel = self.segment(t0, t1)
         g = 0.5 * (gyro[:-1] + gyro[1:])
         a = 0.5 * (accel[:-1] + accel[1:])
         for k, dt in enumerate(np.diff(ts)):
             if dt > 0:
                 pim.integrateMeasurement(a[k], g[k], dt)
-        return pim
 
 
 @dataclass
@@ -377,6 +402,16 @@ class TrackBook:
 
     def factors(self):
         return [tr.factor for tr in self.tracks.values() if tr.factor is not None]
+
+
+def magnetic_factors(fit, opts, imu, gravity, k, t, T, prev=None):
+    """:func:`factors.magnetic.keyframe_magnetic_factors` for keyframe k (time t, pose T) by
+    ``opts.mag_samples``; ``prev = (kp, t_p, T_p, v_p, b_p)``, keyframe kp's time and estimates."""
+    from factors.magnetic import keyframe_magnetic_factors
+    samples = None
+    if prev is not None and opts.mag_samples == "all":
+        samples = (imu.deltas_at, prev[3], prev[4], gravity)
+    return keyframe_magnetic_factors(fit, k, t, T, None if prev is None else prev[:3], samples)
 
 
 def anchored(dataset, initial):

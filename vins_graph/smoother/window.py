@@ -56,7 +56,7 @@ from vins_graph.errors import DivergenceError
 
 from .modes import initial_information, make_mode, nullspace_gtsam
 from .problem import (ImuStream, Options, TrackBook, anchored, imu_params, key_dim, key_kind, keyframe_keys,
-                      keyframe_schedule)
+                      keyframe_schedule, magnetic_factors)
 
 
 class Prior:
@@ -217,9 +217,10 @@ class FixedLagSmoother:
 
     def _add_magnetic(self, k, kp):
         """M(k) from the fitted field at the predicted pose, its field factor and the gradient factor from kp."""
-        from factors.magnetic import keyframe_magnetic_factors
-        prev = None if kp is None else (kp, self.times[kp], self.values.atPose3(X(kp)))
-        M_k, added = keyframe_magnetic_factors(self.mag_fit, k, self.times[k], self.values.atPose3(X(k)), prev)
+        prev = None if kp is None else (kp, self.times[kp], self.values.atPose3(X(kp)), self.values.atVector(V(kp)),
+                                        self.values.atConstantBias(B(kp)))
+        M_k, added = magnetic_factors(self.mag_fit, self.opts, self.imu, self.ds.calibration.gravity, k,
+                                      self.times[k], self.values.atPose3(X(k)), prev)
         self.values.insert(M(k), M_k)
         for oldest, f in added:
             self.mag_factors.setdefault(oldest, []).append(f)
