@@ -207,10 +207,25 @@ class OcMode(PriorMode):
     name = "oc"
     identity_jacobian = False
 
+    _low_rank = None         # (J, U, Vt) of the last local(): J = I - U Vt
+
     def local(self, keys, ref, cur):
         d, I = super().local(keys, ref, cur)
         N_cur, N_ref = nullspace_gtsam(cur, keys), self._per_reference(ref, keys, lambda: nullspace_gtsam(ref, keys))
-        return d, I - (N_cur - N_ref) @ np.linalg.pinv(N_cur)
+        U, Vt = N_cur - N_ref, np.linalg.pinv(N_cur)
+        J = I - U @ Vt
+        self._low_rank = (J, U, Vt)
+        return d, J
+
+    def congruence(self, keys, J, H):
+        """J^T H J for J = I - U Vt with U of rank 4: H - Vt^T A^T - A Vt + Vt^T (U^T A) Vt, A = H U,
+        in O(n^2) instead of two dense products."""
+        if self._low_rank is None or self._low_rank[0] is not J:
+            return super().congruence(keys, J, H)
+        _, U, Vt = self._low_rank
+        A = H @ U
+        AVt = A @ Vt
+        return H - AVt.T - AVt + Vt.T @ ((U.T @ A) @ Vt)
 
 
 class InvariantMode(PriorMode):
