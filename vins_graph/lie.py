@@ -19,6 +19,8 @@ rotation-first order; ``Pose3.retract(d) = T * SE3.exp(d)`` (body side).
 GTSAM's ``NavState`` orders its tangent (theta, p, v) and retracts
 componentwise, which is *not* ``X * SE23.exp``.
 """
+import math
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -131,12 +133,19 @@ class SO3:
         return q if q[3] >= 0 else -q
 
 
+_I3 = np.eye(3)
+_I3.flags.writeable = False
+
+
 def _eye_plus(w, k):
-    """``I + c_k W + c_(k+1) W^2`` with ``c = (A, B, C)`` of :func:`_coeffs`: k = 0 is Exp, k = 1 is Jl."""
+    """``I + c_k W + c_(k+1) W^2`` with ``c = (A, B, C)`` of :func:`_coeffs`: k = 0 is Exp, k = 1 is Jl.
+
+    The EKF calls it for every clone and feature at every update; ``sqrt(w . w)`` is what
+    np.linalg.norm computes for a vector, without its dispatch (the same bits, 5x faster)."""
     w = np.asarray(w, dtype=float)
-    c = _coeffs(np.linalg.norm(w))
+    c = _coeffs(math.sqrt(w.dot(w)))
     W = SO3.hat(w)
-    return np.eye(3) + c[k] * W + c[k + 1] * (W @ W)
+    return _I3 + c[k] * W + c[k + 1] * (W @ W)
 
 
 def _Q(phi, rho):

@@ -71,14 +71,16 @@ class SlamMap:
     def free(self):
         return np.inf if (not self.msckf and self.max == 0) else self.max - len(self.features)
 
-    def _theta_cols(self, ft):
-        """Columns of the rotation error that the feature's error shares, or None."""
+    def _theta_cols(self, ft, slots=None):
+        """Columns of the rotation error that the feature's error shares, or None.
+
+        ``slots``: clone id -> window slot, when the caller asks for many features at once."""
         owner = self.f.variant.feature_coords.theta_owner(ft)
         if owner is None:
             return None
         if owner == "imu":
             return np.arange(0, 3)
-        slot = [c.id for c in self.f.clones].index(owner)
+        slot = slots[owner] if slots is not None else [c.id for c in self.f.clones].index(owner)
         return np.arange(15 + 6 * slot, 18 + 6 * slot)
 
     # ------------------------------------------------------------ propagation
@@ -156,11 +158,12 @@ class SlamMap:
         n = len(f.P)
         H = np.zeros((2 * len(feats), n))
         c0 = 15 + 6 * slot
+        slots = {c.id: i for i, c in enumerate(f.clones)}
         for k, j in enumerate(idx):
             rows = slice(2 * k, 2 * k + 2)
             H[rows, c0:c0 + 6] = Hc[k]
             H[rows, self.cols(j)] = Hf[k]
-            tc = self._theta_cols(self.features[j])
+            tc = self._theta_cols(self.features[j], slots)
             if tc is not None:
                 H[rows, tc] += Hx[k]
         # one chi-square test per observation (2 dof), on the 2x2 innovation covariance; the update reuses H P
@@ -328,8 +331,9 @@ class SlamMap:
 
     def inject(self, dx):
         coords = self.f.variant.feature_coords
+        slots = {c.id: i for i, c in enumerate(self.f.clones)}
         for j, ft in enumerate(self.features):
-            tc = self._theta_cols(ft)
+            tc = self._theta_cols(ft, slots)
             theta = dx[tc] if tc is not None else np.zeros(3)
             ft.p = coords.inject(ft.p, dx[self.cols(j)], theta)
 
