@@ -131,19 +131,29 @@ def keyframe_magnetic_factors(fit, k, t, T, prev=None, samples=None):
             L, b = interval_information(fit, t_p, t, T_p.rotation().matrix(), v_p, b_p, g_G, deltas)
             added.append((kp, mag_interval_factor(X(kp), V(kp), M(kp), M(k), L, b, g_G)))
         else:
-            zp, Gp, Cp = fit.at(t_p)
+            _, Gp, Cp = fit.at(t_p)
             cov = gradient_factor_covariance(T_p.rotation().matrix(), R, T.translation() - T_p.translation(),
                                              Cp[3:, 3:], C[3:, 3:])
             added.append((kp, mag_gradient_factor(X(kp), M(kp), X(k), M(k), Gp, G, cov)))
     return R @ z, added
 
 
-def interval_information(fit, t_p, t, R_p, v_p, b_p, g_G, deltas, eps=1e-9):
+MAX_NODES = 128     # samples per interval factor: its cost grows as the cube of their number
+
+
+def interval_information(fit, t_p, t, R_p, v_p, b_p, g_G, deltas, eps=1e-9, max_nodes=MAX_NODES):
     """:func:`whitened_information` of the interval (t_p, t]: nodes at t_p, every fit sample after it
-    and t (a sample or interpolated), the IMU deltas from t_p at each."""
+    and t (a sample or interpolated), the IMU deltas from t_p at each.
+
+    An interval longer than ``max_nodes`` samples (a keyframe period of more than a second at
+    100 Hz, or frames missing) keeps ``max_nodes`` of them, evenly spread and the last included:
+    Sigma is dense over the samples, so one of 10 s would take seconds and gigabytes."""
+    from vins_graph.errors import DivergenceError
     i0 = int(np.searchsorted(fit.t, t_p + eps, side="left"))
     i1 = int(np.searchsorted(fit.t, t + eps, side="right"))
     inside = np.arange(i0, i1)
+    if len(inside) > max_nodes:
+        inside = inside[np.unique(np.round(np.linspace(len(inside) - 1, 0, max_nodes)).astype(int))]
     ends_on_sample = len(inside) > 0 and abs(fit.t[inside[-1]] - t) <= eps
     z0, G0, C0 = fit.at(t_p)
     zs, Gs, Cs = [z0[None]], [G0[None]], [C0[None]]
@@ -160,7 +170,11 @@ def interval_information(fit, t_p, t, R_p, v_p, b_p, g_G, deltas, eps=1e-9):
     W, y, Sigma = interval_model(node_t - t_p, dR, dp, np.concatenate(zs), np.concatenate(Gs), np.concatenate(Cs),
                                  np.array(measured), R_p.T @ np.asarray(v_p, dtype=float),
                                  R_p.T @ np.asarray(g_G, dtype=float))
-    return whitened_information(W, y, Sigma)
+    try:
+        return whitened_information(W, y, Sigma)
+    except (np.linalg.LinAlgError, ValueError) as e:
+        raise DivergenceError(f"the magnetometer samples of {t_p:.6f}..{t:.6f} s have no usable noise model "
+                              f"({e}): the state estimate is not finite or far out of range") from None
 
 
 # ---------------------------------------------------------------- every array sample of an interval
@@ -218,20 +232,19 @@ def interval_model(tau, dR, dp, z, G, C, measured, u, gamma, floor_uT=1e-4):
     W[-3:, :3], W[-3:, 3:6], W[-3:, 6:9], W[-3:, 9:] = -np.eye(3), -A[-1], -B[-1], np.eye(3)
     y[-3:] = c[-1]
     E[-3:] = dF[-1]
-    E = E.reshape(3 * m + 3, 8 * n)
-    Cn = np.zeros((8 * n, 8 * n))
-    for i in range(n):
-        Cn[8 * i:8 * i + 8, 8 * i:8 * i + 8] = C[i]
-    Sigma = E @ Cn @ E.T + floor_uT ** 2 * np.eye(3 * m + 3)
+    EC = np.einsum("rik,ikl->ril", E, C)                                      # the nodes' noise is block diagonal
+    Sigma = EC.reshape(3 * m + 3, 8 * n) @ E.reshape(3 * m + 3, 8 * n).T + floor_uT ** 2 * np.eye(3 * m + 3)
     return W, y, Sigma
 
 
 def whitened_information(W, y, Sigma, rel_tol=1e-10):
     """The least-squares cost 1/2 |y - W theta|^2_Sigma as a whitened residual ``L theta - b``.
 
-    ``Lambda = W^T Sigma^-1 W = V diag(l) V^T``; ``L = diag(sqrt l) V^T`` over the directions the
-    samples inform (l above ``rel_tol`` of the largest; in a uniform field the velocity's are not)
-    and ``b = diag(1/sqrt l) V^T W^T Sigma^-1 y``: the same cost up to a constant."""
+    ``Lambda = W^T Sigma^-1 W = V diag(l) V^T``; ``L = diag(sqrt l) V^T`` over the directions with
+    l above ``rel_tol`` of the largest and ``b = diag(1/sqrt l) V^T W^T Sigma^-1 y``: the same cost
+    up to a constant, less the dropped directions' information.  The weakest directions are those of
+    ``gamma = R_k^T g`` (seen only through ``G tau^2 / 2``, 1e-11 to 5e-10 of the largest on the
+    simulated scenes), so a factor keeps 9 to 12 rows; the information dropped is negligible."""
     from scipy.linalg import cho_factor, cho_solve
     cf = cho_factor(Sigma, lower=True)
     Lam = W.T @ cho_solve(cf, W)

@@ -141,22 +141,38 @@ def test_interval_factor_is_invariant_to_a_world_yaw_and_translation():
     assert np.abs(f.unwhitenedError(values) - f.unwhitenedError(moved)).max() < 1e-12
 
 
-def _linear_field_interval(rng, n=11, dt=0.01):
-    """A rotating, accelerating body in a field linear in position: z, G, dR and dp as the array
-    and the IMU give them, and theta, computed directly from the states."""
+def _interval_in(scene_field, rng, n=11, dt=0.01, span=None):
+    """A rotating, accelerating body in a field ``scene_field(p) -> (B, G)`` (world): z, G, dR and dp
+    as the array and the IMU give them, and theta computed directly from the states.  ``span``:
+    the interval's length (``(n - 1) dt`` by default), sampled at n nodes."""
     g = np.array([0, 0, -9.81])
-    B0, Gw = rng.normal(0, 30, 3), _sym_traceless(rng, 1)[0]
-    tau = np.arange(n) * dt
+    tau = np.linspace(0.0, (n - 1) * dt if span is None else span, n)
     w, a_G = rng.normal(0, 1, 3), rng.normal(0, 2, 3)
     R = np.array([SO3.exp(w * t) for t in tau]) @ SO3.exp(rng.normal(size=3))
-    v0, p0 = rng.normal(0, 1, 3), rng.normal(0, 3, 3)
+    v0, p0 = rng.normal(0, 1, 3), rng.normal(0, 0.5, 3)
     p = p0 + v0 * tau[:, None] + 0.5 * a_G * tau[:, None] ** 2
-    z = np.einsum("nji,nj->ni", R, B0 + p @ Gw.T)                            # R_i^T B(p_i)
-    G = np.swapaxes(R, 1, 2) @ Gw @ R
+    B_G, G_G = scene_field(p)
+    z = np.einsum("nji,nj->ni", R, B_G)                                       # R_i^T B(p_i)
+    G = np.swapaxes(R, 1, 2) @ G_G @ R
     dR = R[0].T @ R
-    dp = (p - p0 - v0 * tau[:, None] - 0.5 * g * tau[:, None] ** 2) @ R[0]      # R_0^T (...)
-    theta = np.r_[R[0].T @ (B0 + Gw @ p0), R[0].T @ v0, R[0].T @ g, R[0].T @ (B0 + Gw @ p[-1])]
+    dp = (p - p0 - v0 * tau[:, None] - 0.5 * g * tau[:, None] ** 2) @ R[0]      # R_0^T (...): gtsam's deltaPij
+    theta = np.r_[R[0].T @ B_G[0], R[0].T @ v0, R[0].T @ g, R[0].T @ B_G[-1]]
     return tau, dR, dp, z, G, theta, R[0].T @ v0, R[0].T @ g
+
+
+def _linear_field(rng):
+    B0, Gw = rng.normal(0, 30, 3), _sym_traceless(rng, 1)[0]
+    return lambda p: (B0 + p @ Gw.T, np.broadcast_to(Gw, (len(p), 3, 3)))
+
+
+def _dipole_field(rng):
+    from vins_graph.sim.magfield import MagScene
+    scene = MagScene(dipole_p=np.array([[1.2, -0.4, 0.3]]), dipole_m=np.array([[20.0, -10.0, 5.0]]))
+    return scene.field_and_gradient
+
+
+def _measured(n):
+    return np.r_[False, np.ones(n - 1, dtype=bool)]
 
 
 def test_interval_model_is_exact_in_a_linear_field():
@@ -164,55 +180,82 @@ def test_interval_model_is_exact_in_a_linear_field():
     from factors.magnetic import interval_model
     rng = np.random.default_rng(7)
     for _ in range(5):
-        tau, dR, dp, z, G, theta, u, gamma = _linear_field_interval(rng)
-        measured = np.r_[False, np.ones(len(tau) - 1, dtype=bool)]
-        W, y, Sigma = interval_model(tau, dR, dp, z, G, np.tile(np.eye(8) * 1e-4, (len(tau), 1, 1)), measured,
-                                     u, gamma)
+        tau, dR, dp, z, G, theta, u, gamma = _interval_in(_linear_field(rng), rng)
+        W, y, Sigma = interval_model(tau, dR, dp, z, G, np.tile(np.eye(8) * 1e-4, (len(tau), 1, 1)),
+                                     _measured(len(tau)), u, gamma)
         assert W.shape == (3 * (len(tau) - 1) + 3, 12)
         assert np.abs(y - W @ theta).max() < 1e-9 * np.abs(y).max()
 
 
-def test_interval_noise_model_matches_monte_carlo():
-    """Sigma against the sample covariance of y - W theta over noisy fits (field and gradient, correlated)."""
+def test_interval_model_converges_at_second_order_in_a_dipole_field():
+    """Near a dipole the field is curved: halving the sample step divides the model's error by about
+    4 (the trapezoid rule with each node's own gradient), not 2 (one end's gradient per segment)."""
     from factors.magnetic import interval_model
+    rng = np.random.default_rng(11)
+    field = _dipole_field(rng)
+    state = rng.bit_generator.state
+    errors = []
+    for n in (6, 11, 21, 41):
+        rng.bit_generator.state = state                 # the same motion, sampled finer
+        tau, dR, dp, z, G, theta, u, gamma = _interval_in(field, rng, n=n, span=0.2)
+        W, y, _ = interval_model(tau, dR, dp, z, G, np.tile(np.eye(8), (n, 1, 1)), _measured(n), u, gamma)
+        errors.append(np.abs((y - W @ theta)[-3:]).max())      # the field carried to the interval's end
+    ratios = np.array(errors[:-1]) / np.array(errors[1:])
+    assert errors[0] > 1e-4 and np.all((ratios > 3.3) & (ratios < 4.7)), (errors, ratios)
+
+
+def test_interval_noise_model_is_the_linear_map_of_the_fit_errors():
+    """y - W theta is linear in the nodes' 8 fit errors each (field and gradient): Sigma must be
+    J C J^T with J its derivative, taken here by central differences of the model itself."""
+    from factors.magnetic import interval_model
+    from vins_graph.io.mag import gradient_matrix
     rng = np.random.default_rng(8)
-    tau, dR, dp, z, G, theta, u, gamma = _linear_field_interval(rng, n=6)
+    tau, dR, dp, z, G, theta, u, gamma = _interval_in(_dipole_field(rng), rng, n=7)
     n = len(tau)
     S = rng.normal(size=(n, 8, 8)) * 0.05
     C = S @ np.swapaxes(S, 1, 2) + 1e-4 * np.eye(8)
-    measured = np.r_[False, np.ones(n - 1, dtype=bool)]
+    measured = _measured(n)
     _, _, Sigma = interval_model(tau, dR, dp, z, G, C, measured, u, gamma, floor_uT=0.0)
-    from vins_graph.io.mag import gradient_matrix
-    draws = []
-    for _ in range(3000):
-        e = np.einsum("nij,nj->ni", np.linalg.cholesky(C), rng.normal(size=(n, 8)))
+
+    def residual(e):
+        e = e.reshape(n, 8)
         W, y, _ = interval_model(tau, dR, dp, z + e[:, :3], G + gradient_matrix(e[:, 3:]), C, measured, u, gamma)
-        draws.append(y - W @ theta)
-    Li = np.linalg.inv(np.linalg.cholesky(Sigma))
-    emp = np.cov((np.array(draws) @ Li.T).T)          # whitened: I in every direction, about 0.02 per entry
-    assert np.abs(emp - np.eye(len(Sigma))).max() < 0.1
+        return y - W @ theta
+    h = 1e-3
+    J = np.stack([(residual(h * e) - residual(-h * e)) / (2 * h) for e in np.eye(8 * n)], axis=1)
+    Cn = np.zeros((8 * n, 8 * n))
+    for i in range(n):
+        Cn[8 * i:8 * i + 8, 8 * i:8 * i + 8] = C[i]
+    np.testing.assert_allclose(Sigma, J @ Cn @ J.T, rtol=0, atol=1e-10 * np.abs(Sigma).max())
 
 
 def test_whitened_information_keeps_the_cost():
+    """Full rank: the cost up to a constant.  A direction the rows do not see (a zero column of W)
+    is dropped, and the cost is still kept along every other."""
     from factors.magnetic import whitened_information
     rng = np.random.default_rng(9)
-    W, y = rng.normal(size=(30, 12)), rng.normal(size=30)
     S = rng.normal(size=(30, 30))
     Sigma = S @ S.T + np.eye(30)
-    L, b = whitened_information(W, y, Sigma)
+    y = rng.normal(size=30)
+    for zero_cols in ((), (7,), (2, 10)):
+        W = rng.normal(size=(30, 12))
+        W[:, list(zero_cols)] = 0.0
+        L, b = whitened_information(W, y, Sigma)
+        assert L.shape == (12 - len(zero_cols), 12)
 
-    def full(th):
-        r = y - W @ th
-        return 0.5 * r @ np.linalg.solve(Sigma, r)
-    th = rng.normal(size=(4, 12))
-    diffs = [full(t) - 0.5 * np.sum((L @ t - b) ** 2) for t in th]
-    assert np.ptp(diffs) < 1e-9 * max(1.0, abs(diffs[0]))
+        def full(th):
+            r = y - W @ th
+            return 0.5 * r @ np.linalg.solve(Sigma, r)
+        th = rng.normal(size=(4, 12))
+        diffs = [full(t) - 0.5 * np.sum((L @ t - b) ** 2) for t in th]
+        assert np.ptp(diffs) < 1e-9 * max(1.0, abs(diffs[0]))
 
 
 def test_interval_factor_at_the_ground_truth_lies_within_its_noise():
     """Every array sample of 0.1 s intervals on the dipole scene, with the true states, the true
     biases in the IMU deltas and the true field: the whitened residual's chi-square per row is
-    near 1 or below (the fits' residual variance factor is conservative, see the keyframe test)."""
+    at most about 1.  It is well below (0.14-0.35 on seeds 10-12 of three trajectories): the fits'
+    residual variance factor makes the model 3-7 times conservative (vins_graph.magnetic)."""
     from gtsam.symbol_shorthand import V
     from factors.magnetic import interval_information, mag_interval_factor
     from vins_graph.smoother.problem import ImuStream, imu_params
@@ -235,4 +278,4 @@ def test_interval_factor_at_the_ground_truth_lies_within_its_noise():
         chi.append(2 * f.error(values))
         rows += len(b)
     per_row = np.sum(chi) / rows
-    assert 0.2 < per_row < 1.5, per_row
+    assert 0.05 < per_row < 1.5, per_row

@@ -107,7 +107,7 @@ def test_offline_batch_takes_the_magnetometer(twelve_seconds):
 
 def test_gtsam_batch_takes_the_magnetometer(twelve_seconds):
     """gtsam's own smoother marginalizes M(k) with its keyframe.  Its fixed damping leaves it short of
-    the optimum (the module notes), so only a bound: measured 0.050 m (0.045 without; seed 4: 0.038
+    the optimum (the module notes), so only a bound: measured 0.032 m (0.045 without; seed 4: 0.023
     against 0.31)."""
     ds = twelve_seconds
     r = run_method("gtsam:batch", ds, RunConfig(options=MAG))
@@ -130,3 +130,9 @@ def test_bad_input(tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and message in err and "Traceback" not in err, err
         assert not (out / "run.json").exists()
+    out = tmp_path / "out"
+    assert main(["run", "--data", str(tmp_path / "ds"), "--method", "smoother:invariant", "--set", "magnetometer=true",
+                 "--set", "mag_samples=some", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "mag_samples must be all or keyframes" in err, err
+    assert not (out / "run.json").exists()

@@ -200,8 +200,8 @@ class GtsamFixedLag:
                 theta.insert(B(k), b)
                 new.add(gtsam.CombinedImuFactor(X(kp), V(kp), X(k), V(k), B(kp), B(k), pim))
             if self.mag_fit is not None:
-                # the world field M(k) with its field factor, and the gradient factor from kp (gtsam
-                # marginalizes them with the keyframes they touch)
+                # the world field M(k) with the magnetic factors from kp (gtsam marginalizes them
+                # with the keyframes they touch)
                 prev = None if k == 0 else (kp, self.times[kp], self.estimate.atPose3(X(kp)),
                                             self.estimate.atVector(V(kp)), self.estimate.atConstantBias(B(kp)))
                 M_k, added = magnetic_factors(self.mag_fit, self.opts, self.imu, self.ds.calibration.gravity, k, t,

@@ -18,8 +18,8 @@ smoother (same factor stream, :mod:`.problem`):
   graph, the same blocks from a sparse LU (counted as
   ``marginals_sparse_fallback``);
 * with ``magnetometer=true``, the world field M(k) at every keyframe with the
-  smoother's field and gradient factors (:mod:`factors.magnetic`), M(k)
-  starting from the fit seen at the start pose.
+  smoother's magnetic factors (:mod:`factors.magnetic`, by ``mag_samples``),
+  M(k) starting from the fit seen at the start pose.
 
 Options (``--set``): ``offline_iterations`` (100), ``offline_rel_tol`` (1e-6),
 ``init_method`` (``smoother:invariant``); every ``smoother:*`` option also
@@ -101,7 +101,7 @@ def build_graph(dataset, initial, opts, start, landmarks="smart"):
     prior, _ = initial_prior_factor(init)
     graph.add(prior)
     if fit is not None:
-        # M(k) from the fit at the start poses; the field and gradient factors of every keyframe
+        # M(k) from the fit at the start poses; the magnetic factors of every interval
         for k in range(len(times)):
             prev = None if k == 0 else (k - 1, times[k - 1], values.atPose3(X(k - 1)), values.atVector(V(k - 1)),
                                         values.atConstantBias(B(k - 1)))

@@ -100,8 +100,8 @@ class Options:
     zupt, zupt_*        smoother:*: zero-velocity detection (:mod:`vins_graph.zupt`); a static
                         keyframe gets a zero-motion factor to the previous one and a zero
                         body-velocity factor (:mod:`factors.zero_velocity`)
-    magnetometer        the world field M(k) at each keyframe with the array's field and
-                        gradient factors (:mod:`factors.magnetic`; needs mag.csv; off), in
+    magnetometer        the world field M(k) at each keyframe with the array's magnetic
+                        factors (:mod:`factors.magnetic`; needs mag.csv; off), in
                         smoother:*, gtsam:* and offline:batch
     mag_samples         with the magnetometer: "all" (default) puts every array sample into one
                         factor per keyframe interval (:func:`factors.magnetic.mag_interval_factor`),

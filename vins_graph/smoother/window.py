@@ -216,9 +216,13 @@ class FixedLagSmoother:
         return keyframe_keys(k, magnetometer=self.mag_fit is not None)
 
     def _add_magnetic(self, k, kp):
-        """M(k) from the fitted field at the predicted pose, its field factor and the gradient factor from kp."""
-        prev = None if kp is None else (kp, self.times[kp], self.values.atPose3(X(kp)), self.values.atVector(V(kp)),
-                                        self.values.atConstantBias(B(kp)))
+        """M(k) from the fitted field at the predicted pose, and the magnetic factors from kp to k
+        (:func:`~.problem.magnetic_factors`), kp's state where the IMU factor takes it."""
+        prev = None
+        if kp is not None:
+            T, v, b = self.state(kp) if self.truth is not None else (
+                self.values.atPose3(X(kp)), self.values.atVector(V(kp)), self.values.atConstantBias(B(kp)))
+            prev = (kp, self.times[kp], T, v, b)
         M_k, added = magnetic_factors(self.mag_fit, self.opts, self.imu, self.ds.calibration.gravity, k,
                                       self.times[k], self.values.atPose3(X(k)), prev)
         self.values.insert(M(k), M_k)
