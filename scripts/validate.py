@@ -85,7 +85,8 @@ STEPS = [
      "20 runs of the 60 s circle in the dipole scene, P0 = P_base: ATE and NEES (issue 17)",
      ["--out", "{dir}", "--jobs", "{jobs}", "--quiet", "--runs", "20", "--duration", "60", "--seed", "4000",
       "--sim", "mag_scene=dipoles", "--init-yaw-sigma-deg", "0",
-      "--methods", "mvins:std,mvins:ri,mvins:oc,mvins:ideal,mi:std,mi:ri,ekf:std,ekf:ri,ekf:oc"]),
+      "--methods", "mvins:std,mvins:ri,mvins:oc,mvins:ideal,mi:std,mi:ri,ekf:std,ekf:ri,ekf:oc,"
+                   "smoother:invariant[magnetometer=true],smoother:invariant"]),
     ("reproduce_caruso_table1", "Caruso et al. Table I and Fig. 4 analogues: final drift at 0.1 and 30 deg "
      "initial heading sigma on five trajectories (issue 17)", ["--out", "{dir}", "--jobs", "{jobs}"]),
     ("reproduce_caruso_figs", "Caruso et al. Figs. 1-2: heading sigma and x for five initial heading sigmas "
