@@ -154,21 +154,14 @@ def interval_information(fit, t_p, t, R_p, v_p, b_p, g_G, deltas, eps=1e-9, max_
     inside = np.arange(i0, i1)
     if len(inside) > max_nodes:
         inside = inside[np.unique(np.round(np.linspace(len(inside) - 1, 0, max_nodes)).astype(int))]
-    ends_on_sample = len(inside) > 0 and abs(fit.t[inside[-1]] - t) <= eps
-    z0, G0, C0 = fit.at(t_p)
-    zs, Gs, Cs = [z0[None]], [G0[None]], [C0[None]]
-    times = [np.array([t_p]), fit.t[inside]]
-    zs.append(fit.B_I[inside]); Gs.append(fit.G_I[inside]); Cs.append(fit.cov[inside])
-    measured = [False] + [True] * len(inside)
-    if not ends_on_sample:
-        z1, G1, C1 = fit.at(t)
-        zs.append(z1[None]); Gs.append(G1[None]); Cs.append(C1[None])
-        times.append(np.array([t]))
-        measured.append(False)
-    node_t = np.concatenate(times)
+    ends = [t_p] + ([] if len(inside) and abs(fit.t[inside[-1]] - t) <= eps else [t])   # not samples
+    at_ends = [fit.at(te) for te in ends]
+    z, G, C = (np.concatenate([at_ends[0][j][None], x[inside]] + [e[j][None] for e in at_ends[1:]])
+               for j, x in enumerate((fit.B_I, fit.G_I, fit.cov)))
+    node_t = np.r_[t_p, fit.t[inside], ends[1:]]
+    measured = np.r_[False, np.ones(len(inside), dtype=bool), np.zeros(len(ends) - 1, dtype=bool)]
     dR, dp = deltas(node_t, b_p)
-    W, y, Sigma = interval_model(node_t - t_p, dR, dp, np.concatenate(zs), np.concatenate(Gs), np.concatenate(Cs),
-                                 np.array(measured), R_p.T @ np.asarray(v_p, dtype=float),
+    W, y, Sigma = interval_model(node_t - t_p, dR, dp, z, G, C, measured, R_p.T @ np.asarray(v_p, dtype=float),
                                  R_p.T @ np.asarray(g_G, dtype=float))
     try:
         return whitened_information(W, y, Sigma)

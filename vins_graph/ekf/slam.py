@@ -71,16 +71,20 @@ class SlamMap:
     def free(self):
         return np.inf if (not self.msckf and self.max == 0) else self.max - len(self.features)
 
+    def _clone_slots(self):
+        """Clone id -> its slot in the window."""
+        return {c.id: i for i, c in enumerate(self.f.clones)}
+
     def _theta_cols(self, ft, slots=None):
         """Columns of the rotation error that the feature's error shares, or None.
 
-        ``slots``: clone id -> window slot, when the caller asks for many features at once."""
+        ``slots``: :meth:`_clone_slots`, when the caller asks for many features at once."""
         owner = self.f.variant.feature_coords.theta_owner(ft)
         if owner is None:
             return None
         if owner == "imu":
             return np.arange(0, 3)
-        slot = slots[owner] if slots is not None else [c.id for c in self.f.clones].index(owner)
+        slot = (slots if slots is not None else self._clone_slots())[owner]
         return np.arange(15 + 6 * slot, 18 + 6 * slot)
 
     # ------------------------------------------------------------ propagation
@@ -158,7 +162,7 @@ class SlamMap:
         n = len(f.P)
         H = np.zeros((2 * len(feats), n))
         c0 = 15 + 6 * slot
-        slots = {c.id: i for i, c in enumerate(f.clones)}
+        slots = self._clone_slots()
         for k, j in enumerate(idx):
             rows = slice(2 * k, 2 * k + 2)
             H[rows, c0:c0 + 6] = Hc[k]
@@ -331,7 +335,7 @@ class SlamMap:
 
     def inject(self, dx):
         coords = self.f.variant.feature_coords
-        slots = {c.id: i for i, c in enumerate(self.f.clones)}
+        slots = self._clone_slots()
         for j, ft in enumerate(self.features):
             tc = self._theta_cols(ft, slots)
             theta = dx[tc] if tc is not None else np.zeros(3)

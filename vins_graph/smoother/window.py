@@ -215,14 +215,9 @@ class FixedLagSmoother:
     def _kf_keys(self, k):
         return keyframe_keys(k, magnetometer=self.mag_fit is not None)
 
-    def _add_magnetic(self, k, kp):
-        """M(k) from the fitted field at the predicted pose, and the magnetic factors from kp to k
-        (:func:`~.problem.magnetic_factors`), kp's state where the IMU factor takes it."""
-        prev = None
-        if kp is not None:
-            T, v, b = self.state(kp) if self.truth is not None else (
-                self.values.atPose3(X(kp)), self.values.atVector(V(kp)), self.values.atConstantBias(B(kp)))
-            prev = (kp, self.times[kp], T, v, b)
+    def _add_magnetic(self, k, prev):
+        """M(k) from the fitted field at the predicted pose, and the magnetic factors from the keyframe
+        before (:func:`~.problem.magnetic_factors`; ``prev = (kp, t_p, T, v, b)``, None at the first)."""
         M_k, added = magnetic_factors(self.mag_fit, self.opts, self.imu, self.ds.calibration.gravity, k,
                                       self.times[k], self.values.atPose3(X(k)), prev)
         self.values.insert(M(k), M_k)
@@ -657,11 +652,11 @@ class FixedLagSmoother:
             if self.mode.freeze_linearization:
                 for key in keyframe_keys(k):
                     copy_key(self.lin, self.values, key)
-            kp = None
+            prev = None
         else:
             kp = self.window[-1]
-            T, v, b = self.state(kp) if self.truth is not None else (
-                self.values.atPose3(X(kp)), self.values.atVector(V(kp)), self.values.atConstantBias(B(kp)))
+            T, v, b = self.state(kp)        # the truth's in the ground-truth mode, else the estimate
+            prev = (kp, self.times[kp], T, v, b)
             pim = self.imu.preintegrate(self.times[kp], t, b)
             nav = pim.predict(gtsam.NavState(T, v), b)
             insert_state(self.values, k, nav.pose(), nav.velocity(), b)
@@ -674,7 +669,7 @@ class FixedLagSmoother:
         self.window.append(k)
         self.times[k] = t
         if self.mag_fit is not None:
-            self._add_magnetic(k, kp)
+            self._add_magnetic(k, prev)
         if len(feature_ids) == 0:
             self.counters["keyframes_without_features"] += 1
         changed = self.tracks.add_frame(k, feature_ids, uv)
