@@ -214,6 +214,44 @@ def test_a_pair_that_kills_its_worker_is_recorded_and_the_study_goes_on(tmp_path
     assert rows["studytest:crash"]["runs_valid"] == 2 and rows["studytest:consistent"]["runs_valid"] == 4
 
 
+def test_a_pool_that_breaks_between_two_submissions_loses_no_pair(monkeypatch):
+    """A worker can die after one pair's result came back and before the next submission: then
+    ``submit`` itself raises BrokenProcessPool.  Every pair still gets exactly one record, finished
+    pairs are not rerun, and the pairs not yet started go to the next pool."""
+    import concurrent.futures
+    from concurrent.futures import Future
+    from concurrent.futures.process import BrokenProcessPool
+    from vins_graph.study import runner
+
+    submitted = []
+
+    class BreaksAfterTwo:
+        """Runs (instantly) the first two pairs it is given, then reports itself broken."""
+        def __init__(self, max_workers, **kwargs):
+            self.n = 0
+
+        def submit(self, fn, spec, run, method):
+            if self.n == 2:
+                raise BrokenProcessPool("a child process terminated abruptly")
+            self.n += 1
+            submitted.append((run, method))
+            fut = Future()
+            fut.set_result({"run": run, "method": method})
+            return fut
+
+        def shutdown(self, wait=True, cancel_futures=False):
+            pass
+
+    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", BreaksAfterTwo)
+    monkeypatch.setattr(runner, "crashed_record", lambda spec, run, method: {"run": run, "method": method,
+                                                                             "crashed": True})
+    tasks = [(run, m) for run in range(3) for m in ("a", "b")]
+    records = list(runner._execute_processes({}, tasks, jobs=2))
+    assert sorted((r["run"], r["method"]) for r in records) == sorted(tasks)
+    assert not any(r.get("crashed") for r in records)
+    assert sorted(submitted) == sorted(tasks)          # each pair ran once
+
+
 @pytest.mark.parametrize("args, message", [
     (["--runs", "0"], "--runs must be at least 1"),
     (["--sim", "no_such_option=1"], "unknown simulator option(s) no_such_option"),

@@ -245,22 +245,39 @@ def _pool_pass(spec, tasks, jobs):
     running = {}
 
     def top_up():
-        # a bounded queue: finished pairs are written while the rest still run
+        """Submit up to a bounded queue (finished pairs are written while the rest still run); False
+        once the pool is broken, which a worker's death can make it between two submissions."""
         while queue and len(running) < 2 * jobs:
-            task = queue.pop(0)
-            running[pool.submit(run_pair, spec, *task)] = task
+            try:
+                fut = pool.submit(run_pair, spec, *queue[0])
+            except BrokenProcessPool:
+                return False
+            running[fut] = queue.pop(0)
+        return True
+
+    def broken():
+        # the pairs that finished before the break keep their records; the others were in flight
+        lost = []
+        for fut, task in running.items():
+            if fut.done() and not fut.cancelled() and fut.exception() is None:
+                yield fut.result()
+            else:
+                lost.append(task)
+        return lost, queue
     try:
-        top_up()
+        if not top_up():
+            return (yield from broken())
         while running:
             done, _ = wait(running, return_when=FIRST_COMPLETED)
             for fut in done:
                 try:
                     record = fut.result()
                 except BrokenProcessPool:
-                    return list(running.values()), queue
+                    return (yield from broken())
                 del running[fut]
                 yield record
-            top_up()
+            if not top_up():
+                return (yield from broken())
         return [], []
     finally:
         # on an error or Ctrl-C, do not start the queued pairs
