@@ -22,6 +22,17 @@ The feature NEES needs the feature's error in world coordinates, so it is
 reported for the variants with additive world features (std, fej, ideal, oc,
 dri_naive, dri_fej, dli_*); the others show the position NEES only.
 
+Four diagnostic variants of ``ekf:ri``, defined here only, move one kind of
+Jacobian to the truth (``ri``'s unobservable directions do not depend on the
+estimate, and none of these touches them): ``ekf:ri_msckf_truth`` (the MSCKF
+rows at the true poses and points), ``ekf:ri_slam_true_geometry`` (each SLAM
+observation's Jacobian with the feature where it truly is relative to the
+observing clone, placed at the clone's estimate), ``ekf:ri_true_geometry``
+(both) and ``ekf:ri_bias_truth`` (the transition's bias columns, whose
+invariant map has the lever arms [p]x and [v]x, at the true p and v).  A
+block whose error made ``ri`` overconfident would bring it near ``ideal``
+when moved.
+
     python scripts/slam_consistency_check.py --runs 4 --duration 60 --jobs 2
 """
 from __future__ import annotations
@@ -33,12 +44,61 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import vins_graph._threads  # noqa: E402,F401  (one BLAS thread per process)
+import numpy as np  # noqa: E402  (after the thread pinning)
 
 METHODS = ("ekf:ideal", "ekf:fej", "ekf:dri_fej", "ekf:ri")
 
 
+def _diagnostic_variants():
+    """The ri variants with single Jacobians at the truth (see the module's docstring)."""
+    from vins_graph.ekf.imu import BA, BG
+    from vins_graph.ekf.variants import Ri
+    bias = slice(BG.start, BA.stop)
+
+    class RiMsckfTruth(Ri):
+        name = "ri_msckf_truth"
+        needs_truth = True
+
+        def clone_point(self, clone):
+            return clone.R_true, clone.p_true
+
+        def feature_point(self, p_f, feature_ids, truth, anchors):
+            return truth.landmarks(feature_ids)
+
+    class RiSlamTrueGeometry(Ri):
+        name = "ri_slam_true_geometry"
+        needs_truth = True
+
+        def slam_point(self, clone, feature, truth_p_f):
+            if not np.isfinite(truth_p_f).all():
+                return clone.R, clone.p, feature.p
+            p_C = clone.R_true.T @ (truth_p_f - clone.p_true)        # the true point in the clone's frame
+            return clone.R, clone.p, clone.R @ p_C + clone.p
+
+    class RiTrueGeometry(RiSlamTrueGeometry, RiMsckfTruth):
+        name = "ri_true_geometry"
+
+    class RiBiasTruth(Ri):
+        name = "ri_bias_truth"
+        needs_truth = True
+
+        def phi(self, Phi_w, Q_w, ends):
+            # M^-1 only mixes the theta column, so the bias columns of M1 Phi_w M0^-1 are M1's rows
+            Phi, Q = Ri.phi(self, Phi_w, Q_w, ends)
+            Phi[:, bias] = self.coords.imu_map(ends.truth_end[1], ends.truth_end[2]) @ Phi_w[:, bias]
+            return Phi, Q
+
+    return RiMsckfTruth, RiSlamTrueGeometry, RiTrueGeometry, RiBiasTruth
+
+
+def register_diagnostics():
+    from vins_graph.ekf.variants import VARIANTS
+    for cls in _diagnostic_variants():
+        VARIANTS.setdefault(cls.name, cls)
+
+
 def one_run(seed, duration, methods, trajectory, slam_features):
-    import numpy as np
+    register_diagnostics()                 # in a worker process too
     from vins_graph.ekf.filter import MsckfFilter, Truth
     from vins_graph.ekf.slam import SlamMap
     from vins_graph.ekf.update import camera_poses
@@ -152,6 +212,7 @@ def main(argv=None):
     p.add_argument("--seed0", type=int, default=1000, help="seeds are seed0 .. seed0+runs-1")
     p.add_argument("--out", help="write the summary as JSON")
     args = p.parse_args(argv)
+    register_diagnostics()
     from vins_graph.ekf.variants import VARIANTS
     known = sorted(f"ekf:{v}" for v in VARIANTS)
     methods = [m for m in args.methods.split(",") if m]
@@ -168,16 +229,18 @@ def main(argv=None):
     summary = summarize([results[s] for s in seeds], methods, args.early_s)
     print(f"{args.runs} runs, {args.duration:g} s {args.trajectory}, 1 px, {args.slam_features} SLAM features; "
           f"NEES (3 DoF, consistent = 3)")
-    print(f"{'method':16s} {'pos NEES':>9s} {'init early':>11s} {'init later':>11s} {'pos then':>9s} "
+    w = max([16] + [len(m) for m in summary])
+    print(f"{'method':{w}s} {'pos NEES':>9s} {'init early':>11s} {'init later':>11s} {'pos then':>9s} "
           f"{'life':>7s} {'depth':>7s} {'across':>7s} {'e_d/d':>7s} {'s_d/d':>7s} {'common':>7s} {'inits':>6s}")
     for m, r in summary.items():
         if r["n_init"]:
-            print(f"{m:16s} {r['pos_nees']:9.2f} {r['init_early']:11.2f} {r['init_later']:11.2f} "
+            print(f"{m:{w}s} {r['pos_nees']:9.2f} {r['init_early']:11.2f} {r['init_later']:11.2f} "
                   f"{r['pos_at_later_inits']:9.2f} {r['life']:7.2f} {r['life_depth']:7.2f} {r['life_lateral']:7.2f} "
                   f"{r['depth_err_rms']:7.4f} {r['depth_sigma_median']:7.4f} {r['common_share']:7.2f} "
                   f"{r['n_init']:6d}")
         else:                     # features not in world coordinates: the position NEES only
-            print(f"{m:16s} {r['pos_nees']:9.2f}" + "".join(f" {'-':>{w}s}" for w in (11, 11, 9, 7, 7, 7, 7, 7, 7, 6)))
+            dashes = "".join(f" {'-':>{cw}s}" for cw in (11, 11, 9, 7, 7, 7, 7, 7, 7, 6))
+            print(f"{m:{w}s} {r['pos_nees']:9.2f}{dashes}")
     print("life: feature NEES at its updates (3 DoF), split along the ray (depth, 1 DoF) and across it (2 DoF); "
           "e_d/d: rms relative depth error, s_d/d: the filter's median relative depth sigma; common: share of "
           "the relative depth errors' mean square in their per-frame mean over the features (1: a pure scale "

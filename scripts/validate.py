@@ -64,6 +64,11 @@ STEPS = [
     ("slam_consistency_check", "where the EKF with 40 SLAM features loses position consistency on the slow "
      "circle: feature NEES at initialization and over its life (issue 16)",
      ["--out", "{dir}/slam_consistency.json", "--jobs", "{jobs}", "--runs", "4", "--duration", "60"]),
+    ("slam_consistency_check:diagnostics", "the same runs with one kind of ri's Jacobians moved to the truth at a "
+     "time (issue 16)",
+     ["--out", "{dir}/slam_diagnostics.json", "--jobs", "{jobs}", "--runs", "4", "--duration", "60",
+      "--methods", "ekf:ideal,ekf:ri,ekf:ri_msckf_truth,ekf:ri_slam_true_geometry,ekf:ri_true_geometry,"
+      "ekf:ri_bias_truth"]),
     ("smoother_consistency:heading", "smoother heading invariance, yaw sigma 0.1 vs 30 deg, 60 s (issue 4)",
      ["--heading", "--duration", "60", "--out", "{dir}/heading.json"]),
     ("smoother_consistency:nullspace", "smoother nullspace energy after 30 s (issue 4)",

@@ -533,6 +533,55 @@ def test_fejt_keeps_first_estimate_baselines_and_gains_less_scale_information(tm
         assert fejt["rms_sigma"] > 1.1 * fej["rms_sigma"], (family, fej, fejt)
 
 
+def test_slam_consistency_diagnostics_move_only_the_jacobians(monkeypatch):
+    """The script's diagnostic ri variants: the SLAM Jacobian's feature keeps the true geometry
+    relative to the clone at the clone's estimate (the estimate's own point when that is the truth,
+    the estimate where the truth is unknown), the MSCKF points are the truth's, and a run of each
+    gives finite, run-length logs without entering the library's registry."""
+    from types import SimpleNamespace
+    from vins_graph.ekf.variants import VARIANTS
+    mod = load_script("slam_consistency_check")
+    diagnostics = mod._diagnostic_variants()
+    msckf_truth, slam_geometry, both, bias_truth = diagnostics
+    monkeypatch.setattr(mod, "register_diagnostics",
+                        lambda: [monkeypatch.setitem(VARIANTS, c.name, c) for c in diagnostics])
+    rng = np.random.default_rng(5)
+    R_true, R = Rotation.random(2, random_state=7).as_matrix()
+    clone = SimpleNamespace(R=R, p=rng.normal(size=3), R_true=R_true, p_true=rng.normal(size=3))
+    p_f_true = rng.normal(size=3) * 5
+    feature = SimpleNamespace(p=p_f_true + 0.3)
+    for cls in (slam_geometry, both):
+        Rc, pc, pf = cls().slam_point(clone, feature, p_f_true)
+        assert Rc is clone.R and pc is clone.p
+        np.testing.assert_allclose(Rc.T @ (pf - pc), R_true.T @ (p_f_true - clone.p_true), atol=1e-12)
+        at_truth = SimpleNamespace(R=R_true, p=clone.p_true, R_true=R_true, p_true=clone.p_true)
+        np.testing.assert_allclose(cls().slam_point(at_truth, feature, p_f_true)[2], p_f_true, atol=1e-12)
+        assert cls().slam_point(clone, feature, np.full(3, np.nan))[2] is feature.p
+    for cls, want in ((msckf_truth, (R_true, clone.p_true)), (both, (R_true, clone.p_true)),
+                      (slam_geometry, (R, clone.p))):
+        got = cls().clone_point(clone)
+        assert got[0] is want[0] and got[1] is want[1], cls.name
+    # the bias columns' lever arms at the truth: ri's transition where the estimate is the truth
+    from vins_graph.ekf.variants import Ends
+    Phi_w = rng.normal(size=(15, 15))
+    Q_w = rng.normal(size=(15, 15))
+    start, end = (R, rng.normal(size=3), rng.normal(size=3)), (R, rng.normal(size=3), rng.normal(size=3))
+    ends = Ends(0.1, np.array([0, 0, -9.81]), start, start, end, truth_start=start, truth_end=end)
+    ri = make_variant("ri")
+    np.testing.assert_allclose(bias_truth().phi(Phi_w, Q_w, ends)[0], ri.phi(Phi_w, Q_w, ends)[0], atol=1e-12)
+    moved = Ends(0.1, np.array([0, 0, -9.81]), start, start, end, truth_start=start,
+                 truth_end=(R, end[1] + [1.0, 0, 0], end[2]))
+    d = bias_truth().phi(Phi_w, Q_w, moved)[0] - ri.phi(Phi_w, Q_w, moved)[0]
+    assert np.abs(d[:, :9]).max() == 0 and np.abs(d[3:6, 9:15]).max() > 0 and np.abs(d[6:9, 9:15]).max() == 0
+    names = ["ekf:ri", "ekf:ri_msckf_truth", "ekf:ri_slam_true_geometry", "ekf:ri_true_geometry",
+             "ekf:ri_bias_truth"]
+    _, logs = mod.one_run(1000, 2.0, names, "circle", 40)
+    n = len(logs["ekf:ri"]["pos"])
+    assert n > 10 and all(len(logs[m]["pos"]) == n and np.all(np.isfinite(logs[m]["pos"])) for m in names)
+    monkeypatch.undo()
+    assert "ri_true_geometry" not in VARIANTS
+
+
 def test_slam_consistency_check_numbers(tmp_path, capsys):
     """The script's position NEES equals the evaluation's on the same run; the feature NEES of
     ekf:ideal at initialization is chi-square(3)-like; features outside world coordinates show '-'."""
