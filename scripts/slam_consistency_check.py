@@ -23,8 +23,9 @@ reported for the variants with additive world features (std, fej, ideal, oc,
 dri_naive, dri_fej, dli_*); the others show the position NEES only.
 
 Four diagnostic variants of ``ekf:ri``, defined here only, move one kind of
-Jacobian to the truth (``ri``'s unobservable directions do not depend on the
-estimate, and none of these touches them): ``ekf:ri_msckf_truth`` (the MSCKF
+Jacobian to the truth, with the error coordinates' maps (their lever arms)
+taken at the same points, so that the yaw and translation directions stay
+``ri``'s own, independent of the estimate: ``ekf:ri_msckf_truth`` (the MSCKF
 rows at the true poses and points), ``ekf:ri_slam_true_geometry`` (each SLAM
 observation's Jacobian with the feature where it truly is relative to the
 observing clone, placed at the clone's estimate), ``ekf:ri_true_geometry``
@@ -55,9 +56,16 @@ def _diagnostic_variants():
     from vins_graph.ekf.variants import Ri
     bias = slice(BG.start, BA.stop)
 
-    class RiMsckfTruth(Ri):
-        name = "ri_msckf_truth"
+    class AtTheirPoints(Ri):
+        # the coordinate maps' lever arms where the blocks are taken: the invariant Jacobian of that
+        # point, whose yaw and translation directions are ri's own (at the estimate's maps they would not be)
         needs_truth = True
+
+        def map_point(self, current, linearized):
+            return linearized
+
+    class RiMsckfTruth(AtTheirPoints):
+        name = "ri_msckf_truth"
 
         def clone_point(self, clone):
             return clone.R_true, clone.p_true
@@ -65,9 +73,8 @@ def _diagnostic_variants():
         def feature_point(self, p_f, feature_ids, truth, anchors):
             return truth.landmarks(feature_ids)
 
-    class RiSlamTrueGeometry(Ri):
+    class RiSlamTrueGeometry(AtTheirPoints):
         name = "ri_slam_true_geometry"
-        needs_truth = True
 
         def slam_point(self, clone, feature, truth_p_f):
             if not np.isfinite(truth_p_f).all():
@@ -91,18 +98,16 @@ def _diagnostic_variants():
     return RiMsckfTruth, RiSlamTrueGeometry, RiTrueGeometry, RiBiasTruth
 
 
-def register_diagnostics():
+def variants():
+    """The library's variants and the diagnostics, by name (the library's registry is left alone)."""
     from vins_graph.ekf.variants import VARIANTS
-    for cls in _diagnostic_variants():
-        VARIANTS.setdefault(cls.name, cls)
+    return {**VARIANTS, **{cls.name: cls for cls in _diagnostic_variants()}}
 
 
 def one_run(seed, duration, methods, trajectory, slam_features):
-    register_diagnostics()                 # in a worker process too
     from vins_graph.ekf.filter import MsckfFilter, Truth
     from vins_graph.ekf.slam import SlamMap
     from vins_graph.ekf.update import camera_poses
-    from vins_graph.ekf.variants import VARIANTS
     from vins_graph.estimators import RunConfig, resolve_initial
     from vins_graph.sim import SimConfig, simulate
 
@@ -158,7 +163,7 @@ def one_run(seed, duration, methods, trajectory, slam_features):
             e = gt.at([f.t]).p_GI[0] - f.p
             return float(e @ np.linalg.solve(f.pose_covariance()[3:6, 3:6], e))
 
-        variant = VARIANTS[m.split(":")[1]]()
+        variant = variants()[m.split(":")[1]]()
         world = variant.feature_coords.name == "world"
         config = RunConfig(init="draw", options={"slam_features": slam_features}, seed=seed)
         config.initial = resolve_initial(ds, config)
@@ -212,9 +217,7 @@ def main(argv=None):
     p.add_argument("--seed0", type=int, default=1000, help="seeds are seed0 .. seed0+runs-1")
     p.add_argument("--out", help="write the summary as JSON")
     args = p.parse_args(argv)
-    register_diagnostics()
-    from vins_graph.ekf.variants import VARIANTS
-    known = sorted(f"ekf:{v}" for v in VARIANTS)
+    known = sorted(f"ekf:{v}" for v in variants())
     methods = [m for m in args.methods.split(",") if m]
     bad = [m for m in methods if m not in known]
     if bad:

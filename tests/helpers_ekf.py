@@ -19,6 +19,8 @@ def circle_dataset(duration=10.0, seed=3, **kw):
 def observability_ratios(ds, variants, options=None):
     """{variant: |O N| / (|O| |N|) per unobservable direction (yaw, x, y, z)}, and each filter's counters.
 
+    ``variants``: names, or variant instances (keyed by their ``name``).
+
     O stacks every measurement Jacobian times the transition matrices back to the start, at each
     variant's own linearization points; N is its basis of the four directions at the start, and
     of each SLAM feature at its initialization (and of the field B with ``magnetometer``).
@@ -26,7 +28,8 @@ def observability_ratios(ds, variants, options=None):
     ratios, counters = {}, {}
     for name in variants:
         rec = ObservabilityRecorder()
-        variant = make_variant(name)
+        variant = make_variant(name) if isinstance(name, str) else name      # a name or an instance
+        name = variant.name
         f = MsckfFilter(ds, RunConfig(init="draw", options=options or {}), variant, recorder=rec)
         N0 = variant.start_basis((f.R, f.p, f.v), f.truth)
         if f.field is not None:             # the magnetometer's world field B: its rows of the directions

@@ -533,18 +533,18 @@ def test_fejt_keeps_first_estimate_baselines_and_gains_less_scale_information(tm
         assert fejt["rms_sigma"] > 1.1 * fej["rms_sigma"], (family, fej, fejt)
 
 
-def test_slam_consistency_diagnostics_move_only_the_jacobians(monkeypatch):
+def test_slam_consistency_diagnostics_move_only_the_jacobians():
     """The script's diagnostic ri variants: the SLAM Jacobian's feature keeps the true geometry
     relative to the clone at the clone's estimate (the estimate's own point when that is the truth,
-    the estimate where the truth is unknown), the MSCKF points are the truth's, and a run of each
-    gives finite, run-length logs without entering the library's registry."""
+    the estimate where the truth is unknown), the MSCKF points are the truth's, the bias columns move
+    with the truth's lever arms only; each keeps ri's unobservable directions, changes its estimate,
+    and stays out of the library's registry."""
     from types import SimpleNamespace
-    from vins_graph.ekf.variants import VARIANTS
+    from helpers_ekf import observability_ratios
+    from vins_graph.ekf.variants import VARIANTS, Ends
     mod = load_script("slam_consistency_check")
     diagnostics = mod._diagnostic_variants()
     msckf_truth, slam_geometry, both, bias_truth = diagnostics
-    monkeypatch.setattr(mod, "register_diagnostics",
-                        lambda: [monkeypatch.setitem(VARIANTS, c.name, c) for c in diagnostics])
     rng = np.random.default_rng(5)
     R_true, R = Rotation.random(2, random_state=7).as_matrix()
     clone = SimpleNamespace(R=R, p=rng.normal(size=3), R_true=R_true, p_true=rng.normal(size=3))
@@ -562,7 +562,6 @@ def test_slam_consistency_diagnostics_move_only_the_jacobians(monkeypatch):
         got = cls().clone_point(clone)
         assert got[0] is want[0] and got[1] is want[1], cls.name
     # the bias columns' lever arms at the truth: ri's transition where the estimate is the truth
-    from vins_graph.ekf.variants import Ends
     Phi_w = rng.normal(size=(15, 15))
     Q_w = rng.normal(size=(15, 15))
     start, end = (R, rng.normal(size=3), rng.normal(size=3)), (R, rng.normal(size=3), rng.normal(size=3))
@@ -572,14 +571,22 @@ def test_slam_consistency_diagnostics_move_only_the_jacobians(monkeypatch):
     moved = Ends(0.1, np.array([0, 0, -9.81]), start, start, end, truth_start=start,
                  truth_end=(R, end[1] + [1.0, 0, 0], end[2]))
     d = bias_truth().phi(Phi_w, Q_w, moved)[0] - ri.phi(Phi_w, Q_w, moved)[0]
-    assert np.abs(d[:, :9]).max() == 0 and np.abs(d[3:6, 9:15]).max() > 0 and np.abs(d[6:9, 9:15]).max() == 0
+    assert np.abs(d[:, :9]).max() == 0 and np.abs(d[0:3]).max() == 0 and np.abs(d[6:9]).max() == 0
+    assert np.abs(d[3:6, 9:15]).max() > 0
+    # every diagnostic keeps ri's four unobservable directions (the maps move with the blocks)
+    ratios, counters = observability_ratios(make_dataset(duration=5.0, seed=3), [c() for c in diagnostics],
+                                            {"slam_features": 20})
+    for cls in diagnostics:
+        assert counters[cls.name]["slam_observations"] > 300, counters[cls.name]
+        assert ratios[cls.name].max() < 1e-6, f"{cls.name}: |O N| / (|O| |N|) = {ratios[cls.name]}"
     names = ["ekf:ri", "ekf:ri_msckf_truth", "ekf:ri_slam_true_geometry", "ekf:ri_true_geometry",
              "ekf:ri_bias_truth"]
     _, logs = mod.one_run(1000, 2.0, names, "circle", 40)
     n = len(logs["ekf:ri"]["pos"])
-    assert n > 10 and all(len(logs[m]["pos"]) == n and np.all(np.isfinite(logs[m]["pos"])) for m in names)
-    monkeypatch.undo()
-    assert "ri_true_geometry" not in VARIANTS
+    for m in names:
+        assert len(logs[m]["pos"]) == n > 10 and np.all(np.isfinite(logs[m]["pos"])), m
+        assert m == "ekf:ri" or logs[m]["pos"] != logs["ekf:ri"]["pos"], m
+    assert not {c.name for c in diagnostics} & set(VARIANTS)
 
 
 def test_slam_consistency_check_numbers(tmp_path, capsys):

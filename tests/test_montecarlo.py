@@ -252,6 +252,50 @@ def test_a_pool_that_breaks_between_two_submissions_loses_no_pair(monkeypatch):
     assert sorted(submitted) == sorted(tasks)          # each pair ran once
 
 
+def test_pairs_in_flight_when_the_pool_breaks_are_rerun_alone(monkeypatch):
+    """The first pool returns one pair, reports a second's worker dead and never finishes a third:
+    the first keeps its record, the other two are rerun one at a time, and no pair is lost or
+    recorded twice."""
+    import concurrent.futures
+    from concurrent.futures import Future
+    from concurrent.futures.process import BrokenProcessPool
+    from vins_graph.study import runner
+
+    pools, ran = [], []
+
+    class FirstPoolBreaks:
+        def __init__(self, max_workers, **kwargs):
+            self.first = not pools
+            self.jobs = max_workers
+            pools.append(self)
+            self.n = 0
+
+        def submit(self, fn, spec, run, method):
+            fut = Future()
+            self.n += 1
+            if self.first and self.n == 2:
+                fut.set_exception(BrokenProcessPool("a child process terminated abruptly"))
+            elif self.first and self.n == 3:
+                pass                                    # in flight when the pool broke: never finishes
+            else:
+                ran.append((run, method))
+                fut.set_result({"run": run, "method": method})
+            return fut
+
+        def shutdown(self, wait=True, cancel_futures=False):
+            pass
+
+    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", FirstPoolBreaks)
+    monkeypatch.setattr(runner, "crashed_record", lambda spec, run, method: {"run": run, "method": method,
+                                                                             "crashed": True})
+    tasks = [(run, m) for run in range(3) for m in ("a", "b")]
+    records = list(runner._execute_processes({}, tasks, jobs=2))
+    assert sorted((r["run"], r["method"]) for r in records) == sorted(tasks)
+    assert not any(r.get("crashed") for r in records)
+    assert sorted(ran) == sorted(tasks)                   # each pair finished once
+    assert [p.jobs for p in pools[1:3]] == [1, 1]         # the two in flight, alone
+
+
 @pytest.mark.parametrize("args, message", [
     (["--runs", "0"], "--runs must be at least 1"),
     (["--sim", "no_such_option=1"], "unknown simulator option(s) no_such_option"),

@@ -511,7 +511,8 @@ class MsckfFilter:
         H_th, H_p, H_f = observation_blocks(R_lin, p_lin, p_f_lin, self.calib.T_IC)
         p_first = np.stack([c.p_first for c in self.clones])[obs_slot]
         H_th, H_p, H_f = self.variant.correct_H(H_th, H_p, H_f, p_first, p_f_lin, p_lin)
-        H_th, H_p = self.coords.H_blocks(H_th, H_p, p_cur, R_c=self._clone_coord_rotations()[obs_slot])
+        H_th, H_p = self.coords.H_blocks(H_th, H_p, self.variant.map_point(p_cur, p_lin),
+                                         R_c=self._clone_coord_rotations()[obs_slot])
         w = 1.0 / self.sigma_n
         H_x = np.concatenate([H_th, H_p], axis=2) * w[None, :, None]
         H_f = H_f * w[None, :, None]

@@ -123,8 +123,8 @@ class SlamMap:
         p_N = np.stack([f.clones[s].p_first for s in slots])
         H_th, H_p, H_f = var.correct_H_slam(H_th, H_p, H_f, p_N, p_f_first[fi], p_lin, pf_lin)
         p_cur = np.stack([f.clones[s].p for s in slots])
-        H_th, H_p = f.coords.H_blocks(H_th, H_p, p_cur, R_c=f._clone_coord_rotations()[slots])
-        extra = -H_f @ SO3.hat_batch(p_f_cur[fi])          # d(world dp_f)/d(theta) = -[p_f]x
+        H_th, H_p = f.coords.H_blocks(H_th, H_p, var.map_point(p_cur, p_lin), R_c=f._clone_coord_rotations()[slots])
+        extra = -H_f @ SO3.hat_batch(var.map_point(p_f_cur[fi], pf_lin))   # d(world dp_f)/d(theta) = -[p_f]x
         w = (1.0 / f.sigma_n)[None, :, None]
         return np.concatenate([H_th, H_p], axis=2) * w, H_f * w, extra * w
 

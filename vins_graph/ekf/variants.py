@@ -284,6 +284,12 @@ class Std:
         """The rotation that defines body-frame error coordinates (left-invariant errors only)."""
         return current
 
+    def map_point(self, current, linearized):
+        """Where the error coordinates' maps of H (the clones' and features' lever arms) are taken:
+        the estimate, about which the error is defined (``linearized``: where the world-frame blocks
+        were; diagnostics that move those move the maps with them)."""
+        return current
+
     def correct_H_slam(self, H_th, H_p, H_f, p_N, p_f_N, p_lin, p_f_lin):
         """Last correction of a SLAM observation's world-frame (m, 2, 3) blocks.
 
