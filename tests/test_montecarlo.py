@@ -214,41 +214,54 @@ def test_a_pair_that_kills_its_worker_is_recorded_and_the_study_goes_on(tmp_path
     assert rows["studytest:crash"]["runs_valid"] == 2 and rows["studytest:consistent"]["runs_valid"] == 4
 
 
-def test_a_pool_that_breaks_between_two_submissions_loses_no_pair(monkeypatch):
-    """A worker can die after one pair's result came back and before the next submission: then
-    ``submit`` itself raises BrokenProcessPool.  Every pair still gets exactly one record, finished
-    pairs are not rerun, and the pairs not yet started go to the next pool."""
-    import concurrent.futures
+def _finished(run, method):
     from concurrent.futures import Future
-    from concurrent.futures.process import BrokenProcessPool
+    fut = Future()
+    fut.set_result({"run": run, "method": method})
+    return fut
+
+
+class _FakePool:
+    """Stands in for a ProcessPoolExecutor: the test's ``submit`` decides each future; nothing to shut down."""
+    def __init__(self, max_workers, **kwargs):
+        self.jobs, self.n = max_workers, 0
+
+    def shutdown(self, wait=True, cancel_futures=False):
+        pass
+
+
+def _every_pair_once_with(monkeypatch, pool_class):
+    """Run six pairs through the runner's worker pools, replaced by ``pool_class`` (instant, in this
+    process), and check that each gets exactly one record and none is recorded as crashed."""
+    import concurrent.futures
     from vins_graph.study import runner
-
-    submitted = []
-
-    class BreaksAfterTwo:
-        """Runs (instantly) the first two pairs it is given, then reports itself broken."""
-        def __init__(self, max_workers, **kwargs):
-            self.n = 0
-
-        def submit(self, fn, spec, run, method):
-            if self.n == 2:
-                raise BrokenProcessPool("a child process terminated abruptly")
-            self.n += 1
-            submitted.append((run, method))
-            fut = Future()
-            fut.set_result({"run": run, "method": method})
-            return fut
-
-        def shutdown(self, wait=True, cancel_futures=False):
-            pass
-
-    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", BreaksAfterTwo)
+    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", pool_class)
     monkeypatch.setattr(runner, "crashed_record", lambda spec, run, method: {"run": run, "method": method,
                                                                              "crashed": True})
     tasks = [(run, m) for run in range(3) for m in ("a", "b")]
     records = list(runner._execute_processes({}, tasks, jobs=2))
     assert sorted((r["run"], r["method"]) for r in records) == sorted(tasks)
     assert not any(r.get("crashed") for r in records)
+    return tasks
+
+
+def test_a_pool_that_breaks_between_two_submissions_loses_no_pair(monkeypatch):
+    """A worker can die after one pair's result came back and before the next submission: then
+    ``submit`` itself raises BrokenProcessPool.  Every pair still gets exactly one record, finished
+    pairs are not rerun, and the pairs not yet started go to the next pool."""
+    from concurrent.futures.process import BrokenProcessPool
+    submitted = []
+
+    class BreaksAfterTwo(_FakePool):
+        """Runs (instantly) the first two pairs it is given, then reports itself broken."""
+        def submit(self, fn, spec, run, method):
+            if self.n == 2:
+                raise BrokenProcessPool("a child process terminated abruptly")
+            self.n += 1
+            submitted.append((run, method))
+            return _finished(run, method)
+
+    tasks = _every_pair_once_with(monkeypatch, BreaksAfterTwo)
     assert sorted(submitted) == sorted(tasks)          # each pair ran once
 
 
@@ -256,42 +269,27 @@ def test_pairs_in_flight_when_the_pool_breaks_are_rerun_alone(monkeypatch):
     """The first pool returns one pair, reports a second's worker dead and never finishes a third:
     the first keeps its record, the other two are rerun one at a time, and no pair is lost or
     recorded twice."""
-    import concurrent.futures
     from concurrent.futures import Future
     from concurrent.futures.process import BrokenProcessPool
-    from vins_graph.study import runner
-
     pools, ran = [], []
 
-    class FirstPoolBreaks:
+    class FirstPoolBreaks(_FakePool):
         def __init__(self, max_workers, **kwargs):
+            super().__init__(max_workers)
             self.first = not pools
-            self.jobs = max_workers
             pools.append(self)
-            self.n = 0
 
         def submit(self, fn, spec, run, method):
-            fut = Future()
             self.n += 1
-            if self.first and self.n == 2:
-                fut.set_exception(BrokenProcessPool("a child process terminated abruptly"))
-            elif self.first and self.n == 3:
-                pass                                    # in flight when the pool broke: never finishes
-            else:
-                ran.append((run, method))
-                fut.set_result({"run": run, "method": method})
-            return fut
+            if self.first and self.n in (2, 3):
+                fut = Future()            # 2: its worker died; 3: in flight when the pool broke, never done
+                if self.n == 2:
+                    fut.set_exception(BrokenProcessPool("a child process terminated abruptly"))
+                return fut
+            ran.append((run, method))
+            return _finished(run, method)
 
-        def shutdown(self, wait=True, cancel_futures=False):
-            pass
-
-    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", FirstPoolBreaks)
-    monkeypatch.setattr(runner, "crashed_record", lambda spec, run, method: {"run": run, "method": method,
-                                                                             "crashed": True})
-    tasks = [(run, m) for run in range(3) for m in ("a", "b")]
-    records = list(runner._execute_processes({}, tasks, jobs=2))
-    assert sorted((r["run"], r["method"]) for r in records) == sorted(tasks)
-    assert not any(r.get("crashed") for r in records)
+    tasks = _every_pair_once_with(monkeypatch, FirstPoolBreaks)
     assert sorted(ran) == sorted(tasks)                   # each pair finished once
     assert [p.jobs for p in pools[1:3]] == [1, 1]         # the two in flight, alone
 
