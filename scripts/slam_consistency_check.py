@@ -114,6 +114,7 @@ def one_run(seed, duration, methods, trajectory, slam_features):
     ds = simulate(SimConfig(trajectory=trajectory, duration=duration, seed=seed, pixel_noise_px=1.0,
                             max_features=100))
     gt = ds.groundtruth
+    registry = variants()
     out = {}
     for m in methods:
         log = {"pos": [], "init": [], "life": []}
@@ -163,7 +164,7 @@ def one_run(seed, duration, methods, trajectory, slam_features):
             e = gt.at([f.t]).p_GI[0] - f.p
             return float(e @ np.linalg.solve(f.pose_covariance()[3:6, 3:6], e))
 
-        variant = variants()[m.split(":")[1]]()
+        variant = registry[m.split(":")[1]]()
         world = variant.feature_coords.name == "world"
         config = RunConfig(init="draw", options={"slam_features": slam_features}, seed=seed)
         config.initial = resolve_initial(ds, config)

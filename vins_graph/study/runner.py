@@ -265,9 +265,9 @@ def _pool_pass(spec, tasks, jobs):
                 lost.append(task)
         return lost, queue
     try:
-        if not top_up():
-            return (yield from broken())
-        while running:
+        while top_up():
+            if not running:
+                return [], []
             done, _ = wait(running, return_when=FIRST_COMPLETED)
             for fut in done:
                 try:
@@ -276,9 +276,7 @@ def _pool_pass(spec, tasks, jobs):
                     return (yield from broken())
                 del running[fut]
                 yield record
-            if not top_up():
-                return (yield from broken())
-        return [], []
+        return (yield from broken())
     finally:
         # on an error or Ctrl-C, do not start the queued pairs
         pool.shutdown(wait=True, cancel_futures=True)
