@@ -22,17 +22,34 @@ The feature NEES needs the feature's error in world coordinates, so it is
 reported for the variants with additive world features (std, fej, ideal, oc,
 dri_naive, dri_fej, dli_*); the others show the position NEES only.
 
-Four diagnostic variants of ``ekf:ri``, defined here only, move one kind of
-Jacobian to the truth, with the error coordinates' maps (their lever arms)
-taken at the same points, so that the yaw and translation directions stay
-``ri``'s own, independent of the estimate: ``ekf:ri_msckf_truth`` (the MSCKF
-rows at the true poses and points), ``ekf:ri_slam_true_geometry`` (each SLAM
-observation's Jacobian with the feature where it truly is relative to the
-observing clone, placed at the clone's estimate), ``ekf:ri_true_geometry``
-(both) and ``ekf:ri_bias_truth`` (the transition's bias columns, whose
-invariant map has the lever arms [p]x and [v]x, at the true p and v).  A
-block whose error made ``ri`` overconfident would bring it near ``ideal``
-when moved.
+Diagnostic variants, defined here only, move Jacobians between the estimate and
+the truth; those of ``ekf:ri`` take the error coordinates' maps (their lever
+arms) at the same points, so that the yaw and translation directions stay
+``ri``'s own, independent of the estimate:
+
+* one kind of ``ri``'s Jacobian at the truth: ``ekf:ri_msckf_truth`` (the
+  MSCKF rows at the true poses and points), ``ekf:ri_slam_true_geometry``
+  (each SLAM observation's Jacobian with the feature where it truly is
+  relative to the observing clone, placed at the clone's estimate),
+  ``ekf:ri_true_geometry`` (both), ``ekf:ri_bias_truth`` (the transition's
+  bias columns, whose invariant map has the lever arms [p]x and [v]x, at the
+  true p and v);
+* every vision row at the truth, ``ekf:ri_vision_truth`` (the MSCKF rows and
+  the SLAM rows, the features' initialization included), and
+  ``ekf:ri_all_truth``, which adds the propagation's estimate-dependent terms
+  (the bias columns', the noise's and the features' coupling lever arms); then
+  one kind back: ``ekf:ri_all_truth_slam_geometry`` (the SLAM rows at the
+  true geometry placed at the clone's estimate), ``ekf:ri_all_truth_msckf_est``
+  (the MSCKF rows at the estimate);
+* ``ekf:ideal`` with one kind of Jacobian back at the estimate:
+  ``ekf:ideal_phi_est`` (the transition), ``ekf:ideal_msckf_est``,
+  ``ekf:ideal_slam_est``, ``ekf:ideal_vision_est`` (both kinds of rows), and
+  ``ekf:ideal_slam_geometry`` (the SLAM rows at the true geometry placed at
+  the clone's estimate).
+
+A block whose linearization at the estimate made ``ri`` overconfident brings
+it near ``ideal`` when moved to the truth, and ``ideal`` away from itself
+when moved back.
 
     python scripts/slam_consistency_check.py --runs 4 --duration 60 --jobs 2
 """
@@ -51,10 +68,38 @@ METHODS = ("ekf:ideal", "ekf:fej", "ekf:dri_fej", "ekf:ri")
 
 
 def _diagnostic_variants():
-    """The ri variants with single Jacobians at the truth (see the module's docstring)."""
+    """The diagnostic variants, by family (see the module's docstring): ri with one kind of Jacobian at the
+    truth; ri with every Jacobian at the truth, then one kind back at the estimate; ideal with one kind back."""
     from vins_graph.ekf.imu import BA, BG
-    from vins_graph.ekf.variants import Ri
+    from vins_graph.ekf.variants import Ideal, Ri, Std
     bias = slice(BG.start, BA.stop)
+
+    def true_geometry(clone, feature, truth_p_f):
+        # the feature where it truly is relative to the clone, placed at the clone's estimate
+        if not np.isfinite(truth_p_f).all():
+            return clone.R, clone.p, feature.p
+        p_C = clone.R_true.T @ (truth_p_f - clone.p_true)
+        return clone.R, clone.p, clone.R @ p_C + clone.p
+
+    def at_truth(clone, feature, truth_p_f):
+        return clone.R_true, clone.p_true, truth_p_f if np.isfinite(truth_p_f).all() else feature.p
+
+    def make(name, *bases, **attrs):
+        return type("".join(w.capitalize() for w in name.split("_")), bases, {"name": name, **attrs})
+
+    # what each kind of Jacobian is moved to, as mixins (the first base wins)
+    class SlamAtTrueGeometry:
+        def slam_point(self, clone, feature, truth_p_f):
+            return true_geometry(clone, feature, truth_p_f)
+
+    class SlamAtTruth:
+        def slam_point(self, clone, feature, truth_p_f):
+            return at_truth(clone, feature, truth_p_f)
+
+    MsckfAtTruth = type("MsckfAtTruth", (), {"clone_point": Ideal.clone_point, "feature_point": Ideal.feature_point})
+    MsckfAtEstimate = type("MsckfAtEstimate", (), {"clone_point": Std.clone_point,
+                                                   "feature_point": Std.feature_point})
+    SlamAtEstimate = type("SlamAtEstimate", (), {"slam_point": Std.slam_point})
 
     class AtTheirPoints(Ri):
         # the coordinate maps' lever arms where the blocks are taken: the invariant Jacobian of that
@@ -63,27 +108,6 @@ def _diagnostic_variants():
 
         def map_point(self, current, linearized):
             return linearized
-
-    class RiMsckfTruth(AtTheirPoints):
-        name = "ri_msckf_truth"
-
-        def clone_point(self, clone):
-            return clone.R_true, clone.p_true
-
-        def feature_point(self, p_f, feature_ids, truth, anchors):
-            return truth.landmarks(feature_ids)
-
-    class RiSlamTrueGeometry(AtTheirPoints):
-        name = "ri_slam_true_geometry"
-
-        def slam_point(self, clone, feature, truth_p_f):
-            if not np.isfinite(truth_p_f).all():
-                return clone.R, clone.p, feature.p
-            p_C = clone.R_true.T @ (truth_p_f - clone.p_true)        # the true point in the clone's frame
-            return clone.R, clone.p, clone.R @ p_C + clone.p
-
-    class RiTrueGeometry(RiSlamTrueGeometry, RiMsckfTruth):
-        name = "ri_true_geometry"
 
     class RiBiasTruth(Ri):
         name = "ri_bias_truth"
@@ -95,7 +119,32 @@ def _diagnostic_variants():
             Phi[:, bias] = self.coords.imu_map(ends.truth_end[1], ends.truth_end[2]) @ Phi_w[:, bias]
             return Phi, Q
 
-    return RiMsckfTruth, RiSlamTrueGeometry, RiTrueGeometry, RiBiasTruth
+    class RiAllTruth(SlamAtTruth, MsckfAtTruth, AtTheirPoints):
+        """Every vision row at the truth (ri_vision_truth) and the propagation's estimate-dependent terms
+        as well: the bias columns' and the noise's lever arms, and the SLAM features' coupling [p_f]x
+        (one_run reads ``coupling_truth``)."""
+        name = "ri_all_truth"
+        coupling_truth = True
+
+        def phi(self, Phi_w, Q_w, ends):
+            Phi, _ = RiBiasTruth.phi(self, Phi_w, Q_w, ends)
+            M1 = self.coords.imu_map(ends.truth_end[1], ends.truth_end[2])
+            return Phi, M1 @ Q_w @ M1.T
+
+    return (make("ri_msckf_truth", MsckfAtTruth, AtTheirPoints),
+            make("ri_slam_true_geometry", SlamAtTrueGeometry, AtTheirPoints),
+            make("ri_true_geometry", SlamAtTrueGeometry, MsckfAtTruth, AtTheirPoints),
+            RiBiasTruth,
+            # every vision row (MSCKF and SLAM, initialization included) at the truth, maps with them
+            make("ri_vision_truth", SlamAtTruth, MsckfAtTruth, AtTheirPoints),
+            RiAllTruth,
+            make("ri_all_truth_slam_geometry", SlamAtTrueGeometry, RiAllTruth),
+            make("ri_all_truth_msckf_est", MsckfAtEstimate, RiAllTruth),
+            make("ideal_phi_est", Ideal, phi=Std.phi),
+            make("ideal_msckf_est", MsckfAtEstimate, Ideal),
+            make("ideal_slam_est", SlamAtEstimate, Ideal),
+            make("ideal_vision_est", SlamAtEstimate, MsckfAtEstimate, Ideal),
+            make("ideal_slam_geometry", SlamAtTrueGeometry, Ideal))
 
 
 def variants():
@@ -120,6 +169,20 @@ def one_run(seed, duration, methods, trajectory, slam_features):
         log = {"pos": [], "init": [], "life": []}
 
         class RecordingSlam(SlamMap):
+            def propagation_coupling(self, Phi, Q):
+                # ri_all_truth: the features' coupling [p_f]x at their true positions
+                if not getattr(self.f.variant, "coupling_truth", False):
+                    return super().propagation_coupling(Phi, Q)
+                saved = [ft.p for ft in self.features]
+                for ft in self.features:
+                    if np.isfinite(ft.p_true).all():
+                        ft.p = ft.p_true
+                try:
+                    return super().propagation_coupling(Phi, Q)
+                finally:
+                    for ft, p in zip(self.features, saved):
+                        ft.p = p
+
             def _feature_nees(self, j):
                 ft, c = self.features[j], self.cols(j)
                 e = truth.landmarks([ft.id])[0] - ft.p

@@ -69,6 +69,12 @@ STEPS = [
      ["--out", "{dir}/slam_diagnostics.json", "--jobs", "{jobs}", "--runs", "4", "--duration", "60",
       "--methods", "ekf:ideal,ekf:ri,ekf:ri_msckf_truth,ekf:ri_slam_true_geometry,ekf:ri_true_geometry,"
       "ekf:ri_bias_truth"]),
+    ("slam_consistency_check:placement", "the same runs with every vision row of ri at the truth, then one kind "
+     "back at the estimate, and ideal with one kind of Jacobian at the estimate (issue 16)",
+     ["--out", "{dir}/slam_placement.json", "--jobs", "{jobs}", "--runs", "4", "--duration", "60",
+      "--methods", "ekf:ideal,ekf:ideal_phi_est,ekf:ideal_msckf_est,ekf:ideal_slam_est,ekf:ideal_vision_est,"
+      "ekf:ideal_slam_geometry,ekf:ri_vision_truth,ekf:ri_all_truth,ekf:ri_all_truth_slam_geometry,"
+      "ekf:ri_all_truth_msckf_est"]),
     ("smoother_consistency:heading", "smoother heading invariance, yaw sigma 0.1 vs 30 deg, 60 s (issue 4)",
      ["--heading", "--duration", "60", "--out", "{dir}/heading.json"]),
     ("smoother_consistency:nullspace", "smoother nullspace energy after 30 s (issue 4)",

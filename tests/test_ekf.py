@@ -534,59 +534,84 @@ def test_fejt_keeps_first_estimate_baselines_and_gains_less_scale_information(tm
 
 
 def test_slam_consistency_diagnostics_move_only_the_jacobians():
-    """The script's diagnostic ri variants: the SLAM Jacobian's feature keeps the true geometry
-    relative to the clone at the clone's estimate (the estimate's own point when that is the truth,
-    the estimate where the truth is unknown), the MSCKF points are the truth's, the bias columns move
-    with the truth's lever arms only; each keeps ri's unobservable directions, changes its estimate,
-    and stays out of the library's registry."""
+    """The script's diagnostic variants: the SLAM Jacobian's feature keeps the true geometry relative to
+    the clone at the clone's estimate (the estimate's own point when that is the truth, the estimate
+    where the truth is unknown) or is at the truth, the MSCKF points are the truth's or the estimate's,
+    the transition's bias columns and noise move with the truth's lever arms only; each ri diagnostic
+    keeps ri's unobservable directions, each changes its estimate, and none enters the library's registry."""
     from types import SimpleNamespace
     from helpers_ekf import observability_ratios
     from vins_graph.ekf.variants import VARIANTS, Ends
     mod = load_script("slam_consistency_check")
     diagnostics = mod._diagnostic_variants()
-    msckf_truth, slam_geometry, both, bias_truth = diagnostics
+    d = {cls.name: cls for cls in diagnostics}
+    assert len(d) == len(diagnostics)
     rng = np.random.default_rng(5)
     R_true, R = Rotation.random(2, random_state=7).as_matrix()
     clone = SimpleNamespace(R=R, p=rng.normal(size=3), R_true=R_true, p_true=rng.normal(size=3))
     p_f_true = rng.normal(size=3) * 5
     feature = SimpleNamespace(p=p_f_true + 0.3)
-    for cls in (slam_geometry, both):
-        Rc, pc, pf = cls().slam_point(clone, feature, p_f_true)
+    unknown = np.full(3, np.nan)
+    at_truth = SimpleNamespace(R=R_true, p=clone.p_true, R_true=R_true, p_true=clone.p_true)
+    geometry = ("ri_slam_true_geometry", "ri_true_geometry", "ri_all_truth_slam_geometry", "ideal_slam_geometry")
+    for name in geometry:
+        Rc, pc, pf = d[name]().slam_point(clone, feature, p_f_true)
         assert Rc is clone.R and pc is clone.p
         np.testing.assert_allclose(Rc.T @ (pf - pc), R_true.T @ (p_f_true - clone.p_true), atol=1e-12)
-        at_truth = SimpleNamespace(R=R_true, p=clone.p_true, R_true=R_true, p_true=clone.p_true)
-        np.testing.assert_allclose(cls().slam_point(at_truth, feature, p_f_true)[2], p_f_true, atol=1e-12)
-        assert cls().slam_point(clone, feature, np.full(3, np.nan))[2] is feature.p
-    for cls, want in ((msckf_truth, (R_true, clone.p_true)), (both, (R_true, clone.p_true)),
-                      (slam_geometry, (R, clone.p))):
-        got = cls().clone_point(clone)
-        assert got[0] is want[0] and got[1] is want[1], cls.name
-    # the bias columns' lever arms at the truth: ri's transition where the estimate is the truth
+        np.testing.assert_allclose(d[name]().slam_point(at_truth, feature, p_f_true)[2], p_f_true, atol=1e-12)
+    for name in ("ri_vision_truth", "ri_all_truth", "ri_all_truth_msckf_est", "ideal_msckf_est", "ideal_phi_est"):
+        got = d[name]().slam_point(clone, feature, p_f_true)
+        assert got[0] is R_true and got[1] is clone.p_true and got[2] is p_f_true, name
+    for name in ("ri_msckf_truth", "ri_bias_truth", "ideal_slam_est", "ideal_vision_est"):
+        got = d[name]().slam_point(clone, feature, p_f_true)
+        assert got[0] is R and got[1] is clone.p and got[2] is feature.p, name
+    for name in d:
+        assert d[name]().slam_point(clone, feature, unknown)[2] is feature.p, name
+    at_estimate = {"ri_slam_true_geometry", "ri_bias_truth", "ri_all_truth_msckf_est", "ideal_msckf_est",
+                   "ideal_vision_est"}
+    for name in d:
+        want = (R, clone.p) if name in at_estimate else (R_true, clone.p_true)
+        got = d[name]().clone_point(clone)
+        assert got[0] is want[0] and got[1] is want[1], name
+    # the transition: the bias columns' and the noise's lever arms at the truth, equal to ri's where the
+    # estimate is the truth; ideal_phi_est's is the propagation's own (world, at the estimate)
     Phi_w = rng.normal(size=(15, 15))
     Q_w = rng.normal(size=(15, 15))
     start, end = (R, rng.normal(size=3), rng.normal(size=3)), (R, rng.normal(size=3), rng.normal(size=3))
     ends = Ends(0.1, np.array([0, 0, -9.81]), start, start, end, truth_start=start, truth_end=end)
-    ri = make_variant("ri")
-    np.testing.assert_allclose(bias_truth().phi(Phi_w, Q_w, ends)[0], ri.phi(Phi_w, Q_w, ends)[0], atol=1e-12)
     moved = Ends(0.1, np.array([0, 0, -9.81]), start, start, end, truth_start=start,
                  truth_end=(R, end[1] + [1.0, 0, 0], end[2]))
-    d = bias_truth().phi(Phi_w, Q_w, moved)[0] - ri.phi(Phi_w, Q_w, moved)[0]
-    assert np.abs(d[:, :9]).max() == 0 and np.abs(d[0:3]).max() == 0 and np.abs(d[6:9]).max() == 0
-    assert np.abs(d[3:6, 9:15]).max() > 0
-    # every diagnostic keeps ri's four unobservable directions (the maps move with the blocks)
-    ratios, counters = observability_ratios(make_dataset(duration=5.0, seed=3), [c() for c in diagnostics],
+    ri = make_variant("ri")
+    for name in ("ri_bias_truth", "ri_all_truth"):
+        for k in (0, 1):
+            np.testing.assert_allclose(d[name]().phi(Phi_w, Q_w, ends)[k], ri.phi(Phi_w, Q_w, ends)[k], atol=1e-12)
+        D = d[name]().phi(Phi_w, Q_w, moved)[0] - ri.phi(Phi_w, Q_w, moved)[0]
+        assert np.abs(D[:, :9]).max() == 0 and np.abs(D[0:3]).max() == 0 and np.abs(D[6:9]).max() == 0
+        assert np.abs(D[3:6, 9:15]).max() > 0
+    assert np.abs(d["ri_all_truth"]().phi(Phi_w, Q_w, moved)[1] - ri.phi(Phi_w, Q_w, moved)[1]).max() > 0
+    np.testing.assert_array_equal(d["ri_bias_truth"]().phi(Phi_w, Q_w, moved)[1], ri.phi(Phi_w, Q_w, moved)[1])
+    np.testing.assert_array_equal(d["ri_vision_truth"]().phi(Phi_w, Q_w, moved)[0], ri.phi(Phi_w, Q_w, moved)[0])
+    got = d["ideal_phi_est"]().phi(Phi_w, Q_w, moved)
+    assert got[0] is Phi_w and got[1] is Q_w
+    # every ri diagnostic keeps ri's four unobservable directions (the maps move with the blocks)
+    ri_family = [cls for cls in diagnostics if cls.name.startswith("ri_")]
+    ratios, counters = observability_ratios(make_dataset(duration=5.0, seed=3), [c() for c in ri_family],
                                             {"slam_features": 20})
-    for cls in diagnostics:
+    for cls in ri_family:
         assert counters[cls.name]["slam_observations"] > 300, counters[cls.name]
         assert ratios[cls.name].max() < 1e-6, f"{cls.name}: |O N| / (|O| |N|) = {ratios[cls.name]}"
-    names = ["ekf:ri", "ekf:ri_msckf_truth", "ekf:ri_slam_true_geometry", "ekf:ri_true_geometry",
-             "ekf:ri_bias_truth"]
+    # each moves the estimate away from the variant it starts from
+    base = {name: ("ekf:ri_vision_truth" if name == "ri_all_truth" else
+                   "ekf:ri_all_truth" if name.startswith("ri_all_truth_") else
+                   "ekf:ri" if name.startswith("ri_") else "ekf:ideal") for name in d}
+    names = sorted({"ekf:ri", "ekf:ideal", *(f"ekf:{n}" for n in d)})
     _, logs = mod.one_run(1000, 2.0, names, "circle", 40)
     n = len(logs["ekf:ri"]["pos"])
     for m in names:
         assert len(logs[m]["pos"]) == n > 10 and np.all(np.isfinite(logs[m]["pos"])), m
-        assert m == "ekf:ri" or logs[m]["pos"] != logs["ekf:ri"]["pos"], m
-    assert not {c.name for c in diagnostics} & set(VARIANTS)
+    for name, b in base.items():
+        assert logs[f"ekf:{name}"]["pos"] != logs[b]["pos"], (name, b)
+    assert not set(d) & set(VARIANTS)
 
 
 def test_slam_consistency_check_numbers(tmp_path, capsys):
