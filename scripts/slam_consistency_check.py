@@ -36,8 +36,9 @@ arms) at the same points, so that the yaw and translation directions stay
   true p and v);
 * every vision row at the truth, ``ekf:ri_vision_truth`` (the MSCKF rows and
   the SLAM rows, the features' initialization included), and
-  ``ekf:ri_all_truth``, which adds the propagation's estimate-dependent terms
-  (the bias columns', the noise's and the features' coupling lever arms); then
+  ``ekf:ri_all_truth``, which adds the propagation's lever arms at the truth
+  (the bias columns', the noise's and the features' coupling [p_f]x; the
+  rotations in them and the zero-velocity update stay at the estimate); then
   one kind back: ``ekf:ri_all_truth_slam_geometry`` (the SLAM rows at the
   true geometry placed at the clone's estimate), ``ekf:ri_all_truth_msckf_est``
   (the MSCKF rows at the estimate);
@@ -69,7 +70,8 @@ METHODS = ("ekf:ideal", "ekf:fej", "ekf:dri_fej", "ekf:ri")
 
 def _diagnostic_variants():
     """The diagnostic variants, by family (see the module's docstring): ri with one kind of Jacobian at the
-    truth; ri with every Jacobian at the truth, then one kind back at the estimate; ideal with one kind back."""
+    truth; ri with its vision rows and the propagation's lever arms at the truth, then one kind back at the
+    estimate; ideal with one kind back."""
     from vins_graph.ekf.imu import BA, BG
     from vins_graph.ekf.variants import Ideal, Ri, Std
     bias = slice(BG.start, BA.stop)
@@ -120,9 +122,10 @@ def _diagnostic_variants():
             return Phi, Q
 
     class RiAllTruth(SlamAtTruth, MsckfAtTruth, AtTheirPoints):
-        """Every vision row at the truth (ri_vision_truth) and the propagation's estimate-dependent terms
-        as well: the bias columns' and the noise's lever arms, and the SLAM features' coupling [p_f]x
-        (one_run reads ``coupling_truth``)."""
+        """Every vision row at the truth (ri_vision_truth) and the propagation's lever arms as well: the
+        bias columns' and the noise's, and the SLAM features' coupling [p_f]x (one_run reads
+        ``coupling_truth``; elsewhere the coupling stays at the estimate).  The rotations in the bias
+        columns and the noise, and the zero-velocity update, stay at the estimate."""
         name = "ri_all_truth"
         coupling_truth = True
 
@@ -153,6 +156,21 @@ def variants():
     return {**VARIANTS, **{cls.name: cls for cls in _diagnostic_variants()}}
 
 
+def coupling_at_truth(slam, Phi, Q):
+    """``SlamMap.propagation_coupling`` with each feature's lever arm [p_f]x at its true position (where
+    known); the estimates are left as they were."""
+    from vins_graph.ekf.slam import SlamMap
+    saved = [ft.p for ft in slam.features]
+    for ft in slam.features:
+        if np.isfinite(ft.p_true).all():
+            ft.p = ft.p_true
+    try:
+        return SlamMap.propagation_coupling(slam, Phi, Q)
+    finally:
+        for ft, p in zip(slam.features, saved):
+            ft.p = p
+
+
 def one_run(seed, duration, methods, trajectory, slam_features):
     from vins_graph.ekf.filter import MsckfFilter, Truth
     from vins_graph.ekf.slam import SlamMap
@@ -170,18 +188,9 @@ def one_run(seed, duration, methods, trajectory, slam_features):
 
         class RecordingSlam(SlamMap):
             def propagation_coupling(self, Phi, Q):
-                # ri_all_truth: the features' coupling [p_f]x at their true positions
-                if not getattr(self.f.variant, "coupling_truth", False):
-                    return super().propagation_coupling(Phi, Q)
-                saved = [ft.p for ft in self.features]
-                for ft in self.features:
-                    if np.isfinite(ft.p_true).all():
-                        ft.p = ft.p_true
-                try:
-                    return super().propagation_coupling(Phi, Q)
-                finally:
-                    for ft, p in zip(self.features, saved):
-                        ft.p = p
+                if getattr(self.f.variant, "coupling_truth", False):
+                    return coupling_at_truth(self, Phi, Q)
+                return super().propagation_coupling(Phi, Q)
 
             def _feature_nees(self, j):
                 ft, c = self.features[j], self.cols(j)

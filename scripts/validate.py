@@ -72,7 +72,7 @@ STEPS = [
     ("slam_consistency_check:placement", "the same runs with every vision row of ri at the truth, then one kind "
      "back at the estimate, and ideal with one kind of Jacobian at the estimate (issue 16)",
      ["--out", "{dir}/slam_placement.json", "--jobs", "{jobs}", "--runs", "4", "--duration", "60",
-      "--methods", "ekf:ideal,ekf:ideal_phi_est,ekf:ideal_msckf_est,ekf:ideal_slam_est,ekf:ideal_vision_est,"
+      "--methods", "ekf:ideal,ekf:std,ekf:ri,ekf:ideal_phi_est,ekf:ideal_msckf_est,ekf:ideal_slam_est,ekf:ideal_vision_est,"
       "ekf:ideal_slam_geometry,ekf:ri_vision_truth,ekf:ri_all_truth,ekf:ri_all_truth_slam_geometry,"
       "ekf:ri_all_truth_msckf_est"]),
     ("smoother_consistency:heading", "smoother heading invariance, yaw sigma 0.1 vs 30 deg, 60 s (issue 4)",

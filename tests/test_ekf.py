@@ -569,10 +569,15 @@ def test_slam_consistency_diagnostics_move_only_the_jacobians():
         assert d[name]().slam_point(clone, feature, unknown)[2] is feature.p, name
     at_estimate = {"ri_slam_true_geometry", "ri_bias_truth", "ri_all_truth_msckf_est", "ideal_msckf_est",
                    "ideal_vision_est"}
+    p_f_est = rng.normal(size=(2, 3))
+    truth = SimpleNamespace(landmarks=lambda ids: np.array([p_f_true, -p_f_true])[:len(ids)])
     for name in d:
         want = (R, clone.p) if name in at_estimate else (R_true, clone.p_true)
         got = d[name]().clone_point(clone)
         assert got[0] is want[0] and got[1] is want[1], name
+        want = p_f_est if name in at_estimate else truth.landmarks([3, 4])
+        np.testing.assert_array_equal(d[name]().feature_point(p_f_est, np.array([3, 4]), truth, None), want,
+                                      err_msg=name)
     # the transition: the bias columns' and the noise's lever arms at the truth, equal to ri's where the
     # estimate is the truth; ideal_phi_est's is the propagation's own (world, at the estimate)
     Phi_w = rng.normal(size=(15, 15))
@@ -593,7 +598,27 @@ def test_slam_consistency_diagnostics_move_only_the_jacobians():
     np.testing.assert_array_equal(d["ri_vision_truth"]().phi(Phi_w, Q_w, moved)[0], ri.phi(Phi_w, Q_w, moved)[0])
     got = d["ideal_phi_est"]().phi(Phi_w, Q_w, moved)
     assert got[0] is Phi_w and got[1] is Q_w
-    # every ri diagnostic keeps ri's four unobservable directions (the maps move with the blocks)
+    # ri_all_truth's coupling: the lever arms at the true positions (the estimate where unknown), and the
+    # estimates left alone
+    from vins_graph.ekf.slam import SlamFeature, SlamMap
+    slam = SlamMap(SimpleNamespace(variant=ri, clones=[]), 40, True)
+    known, unknown_ft = (SlamFeature(i, rng.normal(size=3), None, None, t)
+                         for i, t in ((0, p_f_true), (1, unknown)))
+    slam.features = [known, unknown_ft]
+    estimates = [ft.p for ft in slam.features]
+    Phi, Q = ri.phi(Phi_w, Q_w, moved)
+    got = mod.coupling_at_truth(slam, Phi, Q)
+    assert [ft.p for ft in slam.features] == estimates and known.p is estimates[0]
+    plain = slam.propagation_coupling(Phi, Q)
+    at_true = SlamMap(SimpleNamespace(variant=ri, clones=[]), 40, True)
+    at_true.features = [SlamFeature(0, p_f_true, None, None, p_f_true), unknown_ft]
+    for k, (g, w) in enumerate(zip(got, at_true.propagation_coupling(Phi, Q))):
+        np.testing.assert_array_equal(g, w)
+        if k:     # the known feature's rows move, the other's stay (in Q_ff, its own block)
+            assert np.abs(g[:3] - plain[k][:3]).max() > 0
+            np.testing.assert_array_equal(g[3:, 3:] if k == 3 else g[3:], plain[k][3:, 3:] if k == 3 else plain[k][3:])
+    # every ri diagnostic keeps ri's four unobservable directions (the maps move with the blocks; there
+    # ri_all_truth couples its features at the estimate, which leaves the basis alone: its feature rows are 0)
     ri_family = [cls for cls in diagnostics if cls.name.startswith("ri_")]
     ratios, counters = observability_ratios(make_dataset(duration=5.0, seed=3), [c() for c in ri_family],
                                             {"slam_features": 20})
