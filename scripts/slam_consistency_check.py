@@ -76,31 +76,22 @@ def _diagnostic_variants():
     from vins_graph.ekf.variants import Ideal, Ri, Std
     bias = slice(BG.start, BA.stop)
 
-    def true_geometry(clone, feature, truth_p_f):
-        # the feature where it truly is relative to the clone, placed at the clone's estimate
-        if not np.isfinite(truth_p_f).all():
-            return clone.R, clone.p, feature.p
-        p_C = clone.R_true.T @ (truth_p_f - clone.p_true)
-        return clone.R, clone.p, clone.R @ p_C + clone.p
-
-    def at_truth(clone, feature, truth_p_f):
-        return clone.R_true, clone.p_true, truth_p_f if np.isfinite(truth_p_f).all() else feature.p
-
     def make(name, *bases, **attrs):
         return type("".join(w.capitalize() for w in name.split("_")), bases, {"name": name, **attrs})
 
     # what each kind of Jacobian is moved to, as mixins (the first base wins)
     class SlamAtTrueGeometry:
         def slam_point(self, clone, feature, truth_p_f):
-            return true_geometry(clone, feature, truth_p_f)
-
-    class SlamAtTruth:
-        def slam_point(self, clone, feature, truth_p_f):
-            return at_truth(clone, feature, truth_p_f)
+            # the feature where it truly is relative to the clone, placed at the clone's estimate
+            if not np.isfinite(truth_p_f).all():
+                return clone.R, clone.p, feature.p
+            p_C = clone.R_true.T @ (truth_p_f - clone.p_true)
+            return clone.R, clone.p, clone.R @ p_C + clone.p
 
     MsckfAtTruth = type("MsckfAtTruth", (), {"clone_point": Ideal.clone_point, "feature_point": Ideal.feature_point})
     MsckfAtEstimate = type("MsckfAtEstimate", (), {"clone_point": Std.clone_point,
                                                    "feature_point": Std.feature_point})
+    SlamAtTruth = type("SlamAtTruth", (), {"slam_point": Ideal.slam_point})
     SlamAtEstimate = type("SlamAtEstimate", (), {"slam_point": Std.slam_point})
 
     class AtTheirPoints(Ri):
@@ -123,11 +114,12 @@ def _diagnostic_variants():
 
     class RiAllTruth(SlamAtTruth, MsckfAtTruth, AtTheirPoints):
         """Every vision row at the truth (ri_vision_truth) and the propagation's lever arms as well: the
-        bias columns' and the noise's, and the SLAM features' coupling [p_f]x (one_run reads
-        ``coupling_truth``; elsewhere the coupling stays at the estimate).  The rotations in the bias
+        bias columns' and the noise's, and the SLAM features' coupling [p_f]x.  The rotations in the bias
         columns and the noise, and the zero-velocity update, stay at the estimate."""
         name = "ri_all_truth"
-        coupling_truth = True
+
+        def coupling_point(self, feature):
+            return feature.p_true if np.isfinite(feature.p_true).all() else feature.p
 
         def phi(self, Phi_w, Q_w, ends):
             Phi, _ = RiBiasTruth.phi(self, Phi_w, Q_w, ends)
@@ -156,21 +148,6 @@ def variants():
     return {**VARIANTS, **{cls.name: cls for cls in _diagnostic_variants()}}
 
 
-def coupling_at_truth(slam, Phi, Q):
-    """``SlamMap.propagation_coupling`` with each feature's lever arm [p_f]x at its true position (where
-    known); the estimates are left as they were."""
-    from vins_graph.ekf.slam import SlamMap
-    saved = [ft.p for ft in slam.features]
-    for ft in slam.features:
-        if np.isfinite(ft.p_true).all():
-            ft.p = ft.p_true
-    try:
-        return SlamMap.propagation_coupling(slam, Phi, Q)
-    finally:
-        for ft, p in zip(slam.features, saved):
-            ft.p = p
-
-
 def one_run(seed, duration, methods, trajectory, slam_features):
     from vins_graph.ekf.filter import MsckfFilter, Truth
     from vins_graph.ekf.slam import SlamMap
@@ -187,11 +164,6 @@ def one_run(seed, duration, methods, trajectory, slam_features):
         log = {"pos": [], "init": [], "life": []}
 
         class RecordingSlam(SlamMap):
-            def propagation_coupling(self, Phi, Q):
-                if getattr(self.f.variant, "coupling_truth", False):
-                    return coupling_at_truth(self, Phi, Q)
-                return super().propagation_coupling(Phi, Q)
-
             def _feature_nees(self, j):
                 ft, c = self.features[j], self.cols(j)
                 e = truth.landmarks([ft.id])[0] - ft.p

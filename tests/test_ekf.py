@@ -598,18 +598,22 @@ def test_slam_consistency_diagnostics_move_only_the_jacobians():
     np.testing.assert_array_equal(d["ri_vision_truth"]().phi(Phi_w, Q_w, moved)[0], ri.phi(Phi_w, Q_w, moved)[0])
     got = d["ideal_phi_est"]().phi(Phi_w, Q_w, moved)
     assert got[0] is Phi_w and got[1] is Q_w
-    # ri_all_truth's coupling: the lever arms at the true positions (the estimate where unknown), and the
-    # estimates left alone
+    # ri_all_truth's coupling (and its one-kind-back variants'): the lever arms at the true positions (the
+    # estimate where unknown); every other variant's at the estimate
     from vins_graph.ekf.slam import SlamFeature, SlamMap
-    slam = SlamMap(SimpleNamespace(variant=ri, clones=[]), 40, True)
     known, unknown_ft = (SlamFeature(i, rng.normal(size=3), None, None, t)
                          for i, t in ((0, p_f_true), (1, unknown)))
+    for name in d:
+        at_truth = name.startswith("ri_all_truth")          # and the variants built on it
+        assert d[name]().coupling_point(known) is (p_f_true if at_truth else known.p), name
+        assert d[name]().coupling_point(unknown_ft) is unknown_ft.p, name
+    slam = SlamMap(SimpleNamespace(variant=d["ri_all_truth"](), clones=[]), 40, True)
     slam.features = [known, unknown_ft]
-    estimates = [ft.p for ft in slam.features]
     Phi, Q = ri.phi(Phi_w, Q_w, moved)
-    got = mod.coupling_at_truth(slam, Phi, Q)
-    assert [ft.p for ft in slam.features] == estimates and known.p is estimates[0]
-    plain = slam.propagation_coupling(Phi, Q)
+    got = slam.propagation_coupling(Phi, Q)
+    plain = SlamMap(SimpleNamespace(variant=ri, clones=[]), 40, True)
+    plain.features = slam.features
+    plain = plain.propagation_coupling(Phi, Q)
     at_true = SlamMap(SimpleNamespace(variant=ri, clones=[]), 40, True)
     at_true.features = [SlamFeature(0, p_f_true, None, None, p_f_true), unknown_ft]
     for k, (g, w) in enumerate(zip(got, at_true.propagation_coupling(Phi, Q))):
@@ -617,8 +621,7 @@ def test_slam_consistency_diagnostics_move_only_the_jacobians():
         if k:     # the known feature's rows move, the other's stay (in Q_ff, its own block)
             assert np.abs(g[:3] - plain[k][:3]).max() > 0
             np.testing.assert_array_equal(g[3:, 3:] if k == 3 else g[3:], plain[k][3:, 3:] if k == 3 else plain[k][3:])
-    # every ri diagnostic keeps ri's four unobservable directions (the maps move with the blocks; there
-    # ri_all_truth couples its features at the estimate, which leaves the basis alone: its feature rows are 0)
+    # every ri diagnostic keeps ri's four unobservable directions (the maps move with the blocks)
     ri_family = [cls for cls in diagnostics if cls.name.startswith("ri_")]
     ratios, counters = observability_ratios(make_dataset(duration=5.0, seed=3), [c() for c in ri_family],
                                             {"slam_features": 20})

@@ -97,7 +97,8 @@ class SlamMap:
         """
         if not self.features or not self.f.variant.feature_coords.couples_imu:
             return None
-        Hx = np.concatenate([SO3.hat(ft.p) for ft in self.features])           # (3l, 3)
+        point = self.f.variant.coupling_point
+        Hx = np.concatenate([SO3.hat(point(ft)) for ft in self.features])       # (3l, 3)
         D = Phi[TH_I].copy()
         D[:, TH_I] -= np.eye(3)
         cols = np.arange(self.offset, self.offset + 3 * len(self.features))

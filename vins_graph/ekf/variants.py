@@ -7,6 +7,9 @@ One filter (:mod:`vins_graph.ekf.filter`) asks its variant these questions:
   frame is taken;
 * ``feature_coords``, ``slam_point``, ``correct_H_slam``, ``feature_basis``: the same
   for SLAM features (:mod:`vins_graph.ekf.slam`);
+* ``map_point``, ``coupling_point``: where the error coordinates' lever arms are taken
+  (in H, and in the propagation of features in the IMU state's group): the estimate, for
+  every variant here; diagnostics move them;
 * ``phi(Phi_w, Q_w, ends)``: the interval's transition and noise in those
   coordinates, given the propagation's own Jacobian ``Phi_w`` (world-frame
   error, at the current estimate) and the states at the interval's ends;
@@ -289,6 +292,11 @@ class Std:
         the estimate, about which the error is defined (``linearized``: where the world-frame blocks
         were; diagnostics that move those move the maps with them)."""
         return current
+
+    def coupling_point(self, feature):
+        """Where a SLAM feature's propagation coupling ``[p_f]x`` is taken (features in the IMU state's
+        group): its estimate, about which its error is defined."""
+        return feature.p
 
     def correct_H_slam(self, H_th, H_p, H_f, p_N, p_f_N, p_lin, p_f_lin):
         """Last correction of a SLAM observation's world-frame (m, 2, 3) blocks.
