@@ -98,7 +98,7 @@ class SlamMap:
         if not self.features or not self.f.variant.feature_coords.couples_imu:
             return None
         point = self.f.variant.coupling_point
-        Hx = np.concatenate([SO3.hat(point(ft)) for ft in self.features])       # (3l, 3)
+        Hx = SO3.hat_batch(np.stack([point(ft) for ft in self.features])).reshape(-1, 3)   # (3l, 3)
         D = Phi[TH_I].copy()
         D[:, TH_I] -= np.eye(3)
         cols = np.arange(self.offset, self.offset + 3 * len(self.features))
